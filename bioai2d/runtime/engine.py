@@ -1,0 +1,515 @@
+"""The asyncio runtime: build the graph, prune by demand, schedule, supervise, hot-swap.
+
+One task per node. Transforms and sinks read their inbox one message at a
+time, so the moment between two messages is a block boundary: that is where a
+hot-swap happens. Sources push through ``emit``, which applies back-pressure
+and waits at a *gate* that a reload closes while it rewires the graph.
+
+Supervision: a stage that raises has the offending message dropped, is
+reported on ``status`` and replaced by a fresh instance after a backoff that
+doubles on consecutive failures; the rest of the graph keeps running (its
+lossless edges simply back up meanwhile).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from ..config import EdgeSpec, GraphConfig, NodeSpec
+from ..errors import Bioai2dError, UserError
+from ..messages import Message, SampleBlock, Status
+from ..stage import Sink, Source, Stage, StageContext, Transform
+from .demand import compute_demand
+from .queues import EOS, Edge, Inbox
+
+log = logging.getLogger("bioai2d.runtime")
+
+
+@dataclass
+class NodeStats:
+    calls: int = 0
+    emitted: int = 0
+    skipped: int = 0
+    errors: int = 0
+    restarts: int = 0
+    busy_s: float = 0.0
+
+
+@dataclass
+class Node:
+    name: str
+    spec: NodeSpec
+    stage: Stage
+    inbox: Inbox = field(default_factory=Inbox)
+    in_edges: list[Edge] = field(default_factory=list)
+    out: dict[str, list[Edge]] = field(default_factory=dict)
+    task: asyncio.Task | None = None
+    active: bool = True
+    demand: set[str] | None = None
+    failures: int = 0
+    finished: bool = False
+    stats: NodeStats = field(default_factory=NodeStats)
+
+    @property
+    def kind(self) -> str:
+        return self.spec.kind
+
+
+class Runtime:
+    """A running graph. ``await run()`` until the sources are exhausted or ``stop()``."""
+
+    def __init__(self, config: GraphConfig, status_history: int = 1000):
+        self.config = config
+        self.nodes: dict[str, Node] = {}
+        self.edges: list[Edge] = []
+        self.gate = asyncio.Event()
+        self.gate.set()
+        self.inflight = 0
+        self._emitting = 0
+        self._quiet = asyncio.Event()
+        self._quiet.set()
+        self._reload_lock = asyncio.Lock()
+        self._demand_pending = False
+        self._stopping = False
+        self._idle_nodes: frozenset[str] = frozenset()
+        self.clock_index = 0
+        self.clock_rate = 1.0
+        self.status_history: deque[Status] = deque(maxlen=status_history)
+        self.status_listeners: list[Callable[[Status], None]] = []
+        self._finished = asyncio.Event()
+
+    # ------------------------------------------------------------------ build
+
+    def _make_stage(self, spec: NodeSpec, config: GraphConfig | None = None) -> Stage:
+        config = config or self.config
+        topics: list[str] = []
+        for e in config.in_edges(spec.name):
+            if e.topic not in topics:
+                topics.append(e.topic)
+        ctx = StageContext(
+            node=spec.name,
+            config_dir=config.config_dir,
+            report=lambda kind, _n=spec.name, **detail: self.report(_n, kind, **detail),
+            demand_changed=self._demand_changed,
+            topics=topics,
+            log=logging.getLogger(f"bioai2d.{spec.name}"),
+        )
+        stage = spec.cls(spec.params, ctx)
+        stage.prepare()
+        return stage
+
+    def build(self) -> None:
+        """Instantiate every stage (``prepare()`` may raise UserError) and wire the edges."""
+        for name in self.config.order:
+            spec = self.config.nodes[name]
+            self.nodes[name] = Node(name, spec, self._make_stage(spec))
+        self._wire(self.config.edges)
+        self._recompute_demand()
+
+    def _wire(self, specs: list[EdgeSpec]) -> None:
+        for node in self.nodes.values():
+            node.inbox = Inbox()
+            node.in_edges = []
+            node.out = {p: [] for p in node.spec.cls.outputs}
+        self.edges = []
+        for es in specs:
+            dst = self.nodes[es.dst]
+            edge = Edge(
+                es.src, es.src_port, es.dst, es.dst_port, dst.inbox, es.policy, es.capacity,
+                on_put=self._on_put, on_drop=self._settle,
+            )
+            dst.in_edges.append(edge)
+            self.nodes[es.src].out[es.src_port].append(edge)
+            self.edges.append(edge)
+
+    # ----------------------------------------------------------------- status
+
+    def report(self, node: str, kind: str, **detail: Any) -> Status:
+        msg = Status(self.clock_index, self.clock_rate, node=node, kind=kind, detail=detail, wall=time.time())
+        self.status_history.append(msg)
+        level = logging.WARNING if kind in ("error", "reload_failed") else logging.INFO
+        log.log(level, "%s %s %s", node or "runtime", kind, detail)
+        for n in self.nodes.values():
+            if isinstance(n.stage, Sink) and n.stage.wants_status:
+                try:
+                    n.stage.publish_status(msg)
+                except Exception:  # a broken sink must not break reporting
+                    log.exception("sink %s failed to publish status", n.name)
+        for cb in self.status_listeners:
+            cb(msg)
+        return msg
+
+    def snapshot(self) -> dict[str, Any]:
+        """Per-node counters and queue depths (for status and tests)."""
+        return {
+            n.name: {
+                "kind": n.kind,
+                "active": n.active,
+                "queued": len(n.inbox),
+                "drops": sum(e.drops for e in n.in_edges),
+                **vars(n.stats),
+            }
+            for n in self.nodes.values()
+        }
+
+    # ----------------------------------------------------------------- demand
+
+    def _demand_changed(self) -> None:
+        # Coalesce bursts (many clients subscribing at once) into one recompute.
+        if self._demand_pending:
+            return
+        self._demand_pending = True
+        try:
+            asyncio.get_running_loop().call_soon(self._recompute_demand)
+        except RuntimeError:  # not running yet: build() computes it
+            self._demand_pending = False
+
+    def _recompute_demand(self) -> None:
+        self._demand_pending = False
+        sink_demand: dict[str, set[str] | None] = {}
+        for n in self.nodes.values():
+            if isinstance(n.stage, Sink):
+                want = n.stage.demand()
+                n.demand = None if want is None else set(want)
+                sink_demand[n.name] = n.demand
+        kinds = {name: n.kind for name, n in self.nodes.items()}
+        order = [name for name in self.config.order if name in self.nodes]
+        active, active_edges = compute_demand(order, kinds, self.edges, sink_demand, self.config.runtime.prune)
+        for e in self.edges:
+            e.active = id(e) in active_edges
+        for n in self.nodes.values():
+            n.active = n.name in active
+        idle = frozenset(n for n in self.nodes if n not in active)
+        if idle != self._idle_nodes:
+            self._idle_nodes = idle
+            self.report("", "demand", idle=sorted(idle), active=sorted(active))
+
+    # ------------------------------------------------------------- accounting
+
+    def _on_put(self) -> None:
+        self.inflight += 1
+        self._quiet.clear()
+
+    def _settle(self) -> None:
+        self.inflight -= 1
+        if self.inflight == 0 and self._emitting == 0:
+            self._quiet.set()
+
+    async def _emit(self, node: Node, port: str, msg: Message) -> None:
+        node.stats.emitted += 1
+        for e in node.out.get(port, ()):
+            if e.active:
+                await e.put(msg)
+
+    async def _source_emit(self, name: str, port: str, msg: Message) -> None:
+        if not self.gate.is_set():
+            await self.gate.wait()
+        # Looked up per call: a hot-swap may have rewired this source's edges.
+        node = self.nodes[name]
+        if isinstance(msg, SampleBlock):
+            self.clock_index, self.clock_rate = msg.end, msg.rate
+        self._emitting += 1
+        self._quiet.clear()
+        try:
+            await self._emit(node, port, msg)
+        finally:
+            self._emitting -= 1
+            if self.inflight == 0 and self._emitting == 0:
+                self._quiet.set()
+
+    # ------------------------------------------------------------ supervision
+
+    def _backoff(self, node: Node) -> float:
+        ro = self.config.runtime
+        return min(ro.backoff_initial * 2 ** max(node.failures - 1, 0), ro.backoff_max)
+
+    async def _recover(self, node: Node, exc: BaseException) -> None:
+        """Report a failure, wait out the backoff, replace the stage by a fresh one."""
+        node.stats.errors += 1
+        node.failures += 1
+        delay = self._backoff(node)
+        where = str(exc) if isinstance(exc, Bioai2dError) else f"{type(exc).__name__}: {exc}"
+        log.debug("stage %s failed", node.name, exc_info=exc)
+        self.report(node.name, "error", error=where, restart_in=delay, errors=node.stats.errors)
+        await asyncio.sleep(delay)
+        old = node.stage
+        try:
+            if isinstance(old, Sink):
+                await _quietly(old.stop())
+            fresh = self._make_stage(node.spec)
+            if isinstance(old, Source):
+                fresh.restore(old.state())  # a source resumes where it was (e.g. replay position)
+            if isinstance(fresh, Sink):
+                await fresh.start()
+        except Exception as exc2:
+            self.report(node.name, "error", error=f"restart failed: {exc2}")
+            return
+        node.stage = fresh
+        node.stats.restarts += 1
+        self.report(node.name, "restart", restarts=node.stats.restarts)
+        if isinstance(fresh, Sink):
+            self._demand_changed()
+
+    async def _call(self, node: Node, fn: Callable[..., Any], *args: Any) -> list[tuple[str, Message]]:
+        t0 = time.perf_counter()
+        try:
+            if getattr(node.stage, "offload", False):
+                out = await asyncio.to_thread(lambda: list(fn(*args)))
+            else:
+                out = list(fn(*args))
+        except Exception as exc:
+            await self._recover(node, exc)
+            return []
+        if fn.__name__ == "process":  # flush() is not a call on a message
+            node.stats.calls += 1
+        node.stats.busy_s += time.perf_counter() - t0
+        node.failures = 0
+        return out
+
+    # ------------------------------------------------------------- node tasks
+
+    async def _transform_loop(self, node: Node) -> None:
+        pending = {id(e) for e in node.in_edges}
+        while True:
+            edge, msg = await node.inbox.get()
+            try:
+                if msg is EOS:
+                    pending.discard(id(edge))
+                    if pending:
+                        continue
+                    stage = node.stage
+                    assert isinstance(stage, Transform)
+                    for port, m in await self._call(node, stage.flush):
+                        await self._emit(node, port, m)
+                    self._send_eos(node)
+                    return
+                if not node.active:
+                    node.stats.skipped += 1
+                    continue
+                stage = node.stage
+                assert isinstance(stage, Transform)
+                for port, m in await self._call(node, stage.process, edge.dst_port, msg):
+                    await self._emit(node, port, m)
+            finally:
+                self._settle()
+
+    async def _sink_loop(self, node: Node) -> None:
+        pending = {id(e) for e in node.in_edges}
+        while True:
+            edge, msg = await node.inbox.get()
+            try:
+                if msg is EOS:
+                    pending.discard(id(edge))
+                    if not pending:
+                        node.finished = True
+                        return
+                    continue
+                if node.demand is not None and edge.topic not in node.demand:
+                    node.stats.skipped += 1
+                    continue
+                stage = node.stage
+                assert isinstance(stage, Sink)
+                t0 = time.perf_counter()
+                try:
+                    await stage.consume(edge.dst_port, edge.topic, msg)
+                except Exception as exc:
+                    await self._recover(node, exc)
+                else:
+                    node.stats.calls += 1
+                    node.stats.busy_s += time.perf_counter() - t0
+                    node.failures = 0
+            finally:
+                self._settle()
+
+    async def _source_loop(self, node: Node) -> None:
+        emit = lambda port, msg, _n=node.name: self._source_emit(_n, port, msg)  # noqa: E731
+        while True:
+            stage = node.stage
+            assert isinstance(stage, Source)
+            try:
+                await stage.run(emit)
+                break
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                await self._recover(node, exc)
+        node.finished = True
+        self._send_eos(node)
+
+    def _send_eos(self, node: Node) -> None:
+        for edges in node.out.values():
+            for e in edges:
+                e.put_eos()
+
+    def _start_task(self, node: Node) -> None:
+        loop = {"source": self._source_loop, "transform": self._transform_loop, "sink": self._sink_loop}[node.kind]
+        node.task = asyncio.create_task(loop(node), name=f"bioai2d:{node.name}")
+
+    # -------------------------------------------------------------- lifecycle
+
+    async def start(self) -> None:
+        if not self.nodes:
+            self.build()
+        for n in self.nodes.values():
+            if isinstance(n.stage, Sink):
+                await n.stage.start()
+        for n in self.nodes.values():
+            self._start_task(n)
+        self._recompute_demand()
+        self.report("", "started", nodes=list(self.nodes))
+
+    async def wait(self) -> None:
+        """Until every non-source task ended (sources exhausted and the graph drained)."""
+        tasks = [n.task for n in self.nodes.values() if n.task is not None]
+        while True:
+            tasks = [n.task for n in self.nodes.values() if n.task is not None and n.kind != "source"]
+            if all(t.done() for t in tasks):
+                break
+            await asyncio.wait(tasks, return_when=asyncio.ALL_COMPLETED)
+        for n in self.nodes.values():
+            if n.task is not None and n.task.done() and not n.task.cancelled() and n.task.exception():
+                raise n.task.exception()  # type: ignore[misc]
+
+    async def run(self) -> None:
+        """Start, then run until the sources are exhausted and everything drained."""
+        await self.start()
+        try:
+            await self.wait()
+        finally:
+            await self.stop()
+
+    async def stop(self) -> None:
+        """Stop the sources, drain what is queued, stop the sinks. Idempotent."""
+        if self._stopping:
+            return
+        self._stopping = True
+        self.gate.set()
+        for n in self.nodes.values():
+            if n.kind == "source" and n.task is not None and not n.task.done():
+                n.task.cancel()
+                await _quietly(n.task)
+                if not n.finished:
+                    n.finished = True
+                    self._send_eos(n)
+        rest = [n.task for n in self.nodes.values() if n.task is not None and not n.task.done()]
+        if rest:
+            done, not_done = await asyncio.wait(rest, timeout=self.config.runtime.drain_timeout)
+            for t in not_done:
+                t.cancel()
+            for t in not_done:
+                await _quietly(t)
+            if not_done:
+                log.warning("drain timed out; %d stage(s) cancelled", len(not_done))
+        for n in self.nodes.values():
+            if isinstance(n.stage, Sink):
+                await _quietly(n.stage.stop())
+        self.report("", "stopped")
+
+    # ---------------------------------------------------------------- reload
+
+    async def _quiesce(self) -> bool:
+        """Close the gate and wait until no message is queued or being processed."""
+        self.gate.clear()
+        try:
+            await asyncio.wait_for(self._quiet.wait(), self.config.runtime.drain_timeout)
+        except asyncio.TimeoutError:
+            return False
+        return True
+
+    async def reload(self, new: GraphConfig) -> bool:
+        """Hot-swap to ``new``: replace only the changed stages, at a block boundary.
+
+        Unchanged stages keep their instance; a changed stage of the same plugin
+        receives its predecessor's state. Nothing queued is lost or duplicated,
+        because the swap waits until the graph is drained with the sources held
+        at the gate. Returns False (and reports) if the new graph cannot start;
+        the old one then keeps running.
+        """
+        async with self._reload_lock:
+            if self._stopping:
+                return False
+            if not await self._quiesce():
+                self.gate.set()
+                self.report("", "reload_failed", error="the graph did not drain in time")
+                return False
+            try:
+                return await self._swap(new)
+            finally:
+                self.gate.set()
+
+    async def _swap(self, new: GraphConfig) -> bool:
+        keep, changed, added = [], [], []
+        fresh: dict[str, Stage] = {}
+        try:
+            for name in new.order:
+                spec = new.nodes[name]
+                old = self.nodes.get(name)
+                if old is not None and old.spec.same_as(spec):
+                    keep.append(name)
+                    continue
+                stage = self._make_stage(spec, new)
+                if old is not None and old.spec.cls is spec.cls:
+                    stage.restore(old.stage.state())
+                fresh[name] = stage
+                (changed if old is not None else added).append(name)
+        except (UserError, Exception) as exc:
+            self.report("", "reload_failed", error=str(exc))
+            return False
+        removed = [n for n in self.nodes if n not in new.nodes]
+        old_edges = sorted(e.key() for e in self.config.edges)
+        new_edges = sorted(e.key() for e in new.edges)
+        if not fresh and not removed and old_edges == new_edges:
+            self.config = new  # runtime options may have changed; nothing to swap
+            self.report("", "reload", changed=[], added=[], removed=[])
+            return True
+
+        # Idle now: stop tasks (all blocked in inbox.get or at the gate) that will be rebuilt.
+        for name, node in self.nodes.items():
+            if node.task is None:
+                continue
+            if node.kind == "source" and name in keep and not node.finished:
+                continue  # keeps running: its emit looks its node up by name
+            node.task.cancel()
+            await _quietly(node.task)
+        for name in removed + changed:
+            st = self.nodes[name].stage
+            if isinstance(st, Sink):
+                await _quietly(st.stop())
+
+        old_nodes = self.nodes
+        self.config = new
+        self.nodes = {}
+        for name in new.order:
+            if name in keep:
+                node = old_nodes[name]
+                node.spec = new.nodes[name]
+            else:
+                node = Node(name, new.nodes[name], fresh[name])
+            self.nodes[name] = node
+        self._wire(new.edges)
+        for name in changed + added:
+            st = self.nodes[name].stage
+            if isinstance(st, Sink):
+                await st.start()
+        for name, node in self.nodes.items():
+            if node.kind == "source" and name in keep and node.task is not None and not node.task.done():
+                continue
+            if node.kind == "source" and name in keep and node.finished:
+                self._send_eos(node)
+                continue
+            self._start_task(node)
+        self._recompute_demand()
+        self.report("", "reload", changed=changed, added=added, removed=removed)
+        return True
+
+
+async def _quietly(aw: Any) -> None:
+    try:
+        await aw
+    except (asyncio.CancelledError, Exception):
+        pass
