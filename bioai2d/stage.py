@@ -118,7 +118,11 @@ class Source(Stage):
         """Produce messages with ``await emit(port, msg)``; return when exhausted.
 
         ``emit`` applies back-pressure (and pauses during a hot-swap), so a
-        source must not assume it returns at once.
+        source must not assume it returns at once. A message counts as
+        delivered only once ``emit`` has returned: ``state()`` must describe
+        the position after the last *returned* emit, so that a successor
+        restored from it (after a hot-swap cancelled this ``run``) sends the
+        pending message again, neither losing nor duplicating it.
         """
         raise NotImplementedError
 
@@ -143,5 +147,6 @@ class Sink(Stage):
         """Receive a ``status`` message from the runtime (non-blocking). Default: ignore."""
         return None
 
-    #: Whether this sink wants the runtime's ``status`` topic delivered.
-    wants_status: ClassVar[bool] = False
+    #: Whether this sink wants the runtime's ``status`` topic delivered
+    #: (a class default an instance may override from its params).
+    wants_status: bool = False

@@ -87,16 +87,12 @@ class Runtime:
 
     def _make_stage(self, spec: NodeSpec, config: GraphConfig | None = None) -> Stage:
         config = config or self.config
-        topics: list[str] = []
-        for e in config.in_edges(spec.name):
-            if e.topic not in topics:
-                topics.append(e.topic)
         ctx = StageContext(
             node=spec.name,
             config_dir=config.config_dir,
             report=lambda kind, _n=spec.name, **detail: self.report(_n, kind, **detail),
             demand_changed=self._demand_changed,
-            topics=topics,
+            topics=_wired_topics(config, spec.name),
             log=logging.getLogger(f"bioai2d.{spec.name}"),
         )
         stage = spec.cls(spec.params, ctx)
@@ -488,6 +484,8 @@ class Runtime:
             if name in keep:
                 node = old_nodes[name]
                 node.spec = new.nodes[name]
+                # A kept sink may have been rewired: it reads its topics from ctx.
+                node.stage.ctx.topics[:] = _wired_topics(new, name)
             else:
                 node = Node(name, new.nodes[name], fresh[name])
             self.nodes[name] = node
@@ -506,6 +504,15 @@ class Runtime:
         self._recompute_demand()
         self.report("", "reload", changed=changed, added=added, removed=removed)
         return True
+
+
+def _wired_topics(config: GraphConfig, node: str) -> list[str]:
+    """The topics wired into ``node``, in config order, without repeats."""
+    topics: list[str] = []
+    for e in config.in_edges(node):
+        if e.topic not in topics:
+            topics.append(e.topic)
+    return topics
 
 
 async def _quietly(aw: Any) -> None:

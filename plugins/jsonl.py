@@ -1,0 +1,169 @@
+"""``jsonl``: write every consumed message as one JSON line (``encode_event``).
+
+Lines are buffered and written by a worker thread (a slow disk or a stdout pipe
+never blocks the event loop): the buffer is flushed ``flush_interval`` seconds
+after the first line written into it (at most ~100 ms by default), when it
+grows past ``max_buffer`` bytes (then ``consume`` waits for the write: that is
+the back-pressure, nothing grows without bound), and on ``stop()``.
+
+``path: "-"`` writes to standard output. ``status: true`` also writes the
+runtime's ``status`` messages (topic ``status``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import IO, ClassVar
+
+from pydantic import Field
+
+from bioai2d.errors import ConfigError, Problem, StageError, UserError
+from bioai2d.messages import Message, encode_event
+from bioai2d.stage import Sink, StageContext, StageParams
+
+
+class JsonlSink(Sink):
+    description: ClassVar[str] = "Write events as JSON lines to a file or stdout"
+    inputs: ClassVar[dict[str, type[Message]]] = {"events": Message}
+    outputs: ClassVar[dict[str, type[Message]]] = {}
+
+    class Params(StageParams):
+        path: str = Field(min_length=1, description='output file (relative to the config folder); "-" = stdout')
+        topics: list[str] | None = Field(None, description="topics to write; null = every wired topic")
+        status: bool = Field(False, description="also write the runtime's status messages")
+        flush_interval: float = Field(0.1, ge=0, le=60, allow_inf_nan=False,
+                                      description="seconds a written line may wait in the buffer; 0 = flush every line")
+        append: bool = Field(False, description="append to an existing file instead of replacing it")
+        max_buffer: int = Field(1 << 20, ge=1, description="bytes buffered before consume() waits for the write")
+
+    params: Params
+
+    def __init__(self, params: StageParams, ctx: StageContext):
+        super().__init__(params, ctx)
+        p = self.params
+        # An instance attribute shadowing the class default: the runtime asks the instance.
+        self.wants_status = bool(p.status)  # type: ignore[misc]
+        self._topics: frozenset[str] | None = frozenset(p.topics) if p.topics is not None else None
+        self._path: Path | None = None if p.path == "-" else ctx.resolve(p.path)
+        self._file: IO[str] | None = None
+        self._buf: list[str] = []
+        self._size = 0
+        # One worker thread: writes (and the close) run one at a time, in order,
+        # even if the coroutine that submitted one is cancelled meanwhile.
+        self._writer: ThreadPoolExecutor | None = None
+        self._dirty = asyncio.Event()
+        self._flusher: asyncio.Task[None] | None = None
+        self._closed = False
+        self._error: Exception | None = None
+        self.lines = 0  # lines handed to the file so far (for tests/metrics)
+
+    @property
+    def path(self) -> Path | None:
+        """The resolved output file, or None for stdout."""
+        return self._path
+
+    # ----------------------------------------------------------------- setup
+
+    def prepare(self) -> None:
+        if self._topics is not None and self.ctx.topics:
+            unknown = sorted(self._topics - set(self.ctx.topics))
+            if unknown:
+                self.ctx.log.warning("%s: topics %s are not wired into this sink (wired: %s)",
+                                     self.ctx.node, unknown, ", ".join(self.ctx.topics))
+        path = self._path
+        if path is None:
+            return
+        if path.is_dir():
+            raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: output path is a directory"))
+        parent = path.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: {parent} is not a directory"))
+        if not os.access(parent if not path.exists() else path, os.W_OK):
+            raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: not writable"))
+
+    def demand(self) -> set[str] | None:
+        return set(self._topics) if self._topics is not None else None
+
+    async def start(self) -> None:
+        if self._path is None:
+            self._file = sys.stdout
+        else:
+            try:
+                self._path.parent.mkdir(parents=True, exist_ok=True)
+                self._file = open(self._path, "a" if self.params.append else "w",
+                                  encoding="utf-8", newline="\n")
+            except OSError as exc:
+                raise UserError.at(self._path, 0, f"cannot open for writing: {exc.strerror or exc}") from None
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"bioai2d-{self.ctx.node}")
+        self._closed = False
+        if self.params.flush_interval > 0:
+            self._flusher = asyncio.create_task(self._flush_loop(), name=f"bioai2d:{self.ctx.node}:flush")
+        if self._buf:
+            self._dirty.set()
+
+    async def stop(self) -> None:
+        if self._flusher is not None:
+            self._flusher.cancel()
+            try:
+                await self._flusher
+            except asyncio.CancelledError:
+                pass
+            self._flusher = None
+        await self._flush()
+        self._closed = True
+        f, self._file = self._file, None
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            if f is not None and f is not sys.stdout:
+                await asyncio.get_running_loop().run_in_executor(writer, f.close)
+            writer.shutdown(wait=False)
+
+    # --------------------------------------------------------------- writing
+
+    async def consume(self, port: str, topic: str, msg: Message) -> None:
+        if self._error is not None:
+            exc, self._error = self._error, None
+            raise StageError(f"{self.ctx.node}: writing {self._path or 'stdout'} failed: {exc}") from exc
+        if self._topics is not None and topic not in self._topics:
+            return
+        self._append(encode_event(msg, topic))
+        if self.params.flush_interval == 0 or self._size >= self.params.max_buffer:
+            await self._flush()
+
+    def publish_status(self, msg: Message) -> None:
+        if self.wants_status and not self._closed:
+            self._append(encode_event(msg, "status"))
+
+    def _append(self, line: str) -> None:
+        self._buf.append(line)
+        self._size += len(line) + 1
+        self._dirty.set()
+
+    async def _flush_loop(self) -> None:
+        try:
+            while True:
+                await self._dirty.wait()
+                await asyncio.sleep(self.params.flush_interval)
+                await self._flush()
+        except Exception as exc:  # e.g. disk full: fail the next consume(), visibly
+            self._error = exc
+
+    async def _flush(self) -> None:
+        self._dirty.clear()
+        if not self._buf or self._file is None or self._writer is None:
+            return
+        lines, self._buf, self._size = self._buf, [], 0
+        self.lines += len(lines)
+        text = "\n".join(lines) + "\n"
+        await asyncio.get_running_loop().run_in_executor(self._writer, self._write, self._file, text)
+
+    @staticmethod
+    def _write(f: IO[str], text: str) -> None:
+        f.write(text)
+        f.flush()

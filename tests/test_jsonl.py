@@ -1,0 +1,199 @@
+"""The JSON-lines sink."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from bioai2d.errors import UserError
+from bioai2d.messages import SampleBlock, Spike, Status, Touch, encode_event
+from bioai2d.stage import StageContext
+from bioai2d_plugins.jsonl import JsonlSink
+
+
+def make(folder: Path, topics_wired: list[str] | None = None, **params) -> JsonlSink:
+    params.setdefault("path", "events.jsonl")
+    ctx = StageContext(node="recorder", config_dir=folder, topics=topics_wired or [])
+    sink = JsonlSink(JsonlSink.Params(**params), ctx)
+    sink.prepare()
+    return sink
+
+
+def read_lines(path: Path) -> list[dict]:
+    text = path.read_text(encoding="utf-8")
+    assert text == "" or text.endswith("\n")
+    return [json.loads(line) for line in text.splitlines()]
+
+
+TOUCH = Touch(index=2500, rate=10000.0, x=12.5, y=80.0, force=0.3, sigma=1.5, snr=20.0, flags=("edge",))
+SPIKE = Spike(index=2490, rate=10000.0, amplitudes=(0.1, 0.2, 0.3, float("nan")), snr=9.0)
+
+
+async def test_one_valid_json_line_per_message(tmp_path: Path) -> None:
+    sink = make(tmp_path)
+    await sink.start()
+    block = SampleBlock(index=100, rate=1000.0, data=np.ones((3, 4)))
+    for topic, msg in [("touch", TOUCH), ("spike", SPIKE), ("samples", block), ("touch", TOUCH)]:
+        await sink.consume("events", topic, msg)
+    await sink.stop()
+    raw = (tmp_path / "events.jsonl").read_text().splitlines()
+    assert raw[0] == encode_event(TOUCH, "touch")  # the one encoding, not a second one
+    lines = read_lines(tmp_path / "events.jsonl")
+    assert [ev["topic"] for ev in lines] == ["touch", "spike", "samples", "touch"]
+    assert lines[0]["t"] == 0.25 and lines[0]["x"] == 12.5 and lines[0]["flags"] == ["edge"]
+    assert lines[1]["t"] == 0.249 and lines[1]["amplitudes"][3] is None  # NaN -> null, still JSON
+    assert lines[2]["t"] == 0.1 and lines[2]["n"] == 3 and lines[2]["data"] == [[1.0] * 4] * 3
+    assert sink.lines == 4
+
+
+async def test_topic_is_the_wired_topic_name(tmp_path: Path) -> None:
+    sink = make(tmp_path)
+    await sink.start()
+    await sink.consume("events", "left_touch", TOUCH)
+    await sink.stop()
+    assert read_lines(tmp_path / "events.jsonl")[0]["topic"] == "left_touch"
+
+
+async def test_parent_folders_are_created(tmp_path: Path) -> None:
+    sink = make(tmp_path, path="out/2024/session/events.jsonl")
+    assert not (tmp_path / "out").exists()
+    await sink.start()
+    await sink.consume("events", "touch", TOUCH)
+    await sink.stop()
+    assert sink.path == tmp_path / "out/2024/session/events.jsonl"
+    assert read_lines(sink.path)[0]["topic"] == "touch"
+
+
+async def test_absolute_path_is_kept(tmp_path: Path) -> None:
+    target = tmp_path / "abs" / "e.jsonl"
+    sink = make(tmp_path / "elsewhere", path=str(target))
+    await sink.start()
+    await sink.consume("events", "touch", TOUCH)
+    await sink.stop()
+    assert len(read_lines(target)) == 1
+
+
+async def test_status_param_writes_status_messages(tmp_path: Path) -> None:
+    off = make(tmp_path, path="off.jsonl")
+    on = make(tmp_path, path="on.jsonl", status=True)
+    assert JsonlSink.wants_status is False
+    assert off.wants_status is False and on.wants_status is True
+    status = Status(index=500, rate=1000.0, node="locator", kind="restart", detail={"restarts": 1}, wall=1.5)
+    for sink in (off, on):
+        await sink.start()
+        sink.publish_status(status)
+        await sink.consume("events", "touch", TOUCH)
+        await sink.stop()
+    assert [e["topic"] for e in read_lines(tmp_path / "off.jsonl")] == ["touch"]
+    on_lines = read_lines(tmp_path / "on.jsonl")
+    assert [e["topic"] for e in on_lines] == ["status", "touch"]
+    assert on_lines[0] == {"topic": "status", "t": 0.5, "node": "locator", "kind": "restart",
+                           "wall": 1.5, "restarts": 1}
+
+
+async def test_topics_filter_and_demand(tmp_path: Path) -> None:
+    assert make(tmp_path).demand() is None
+    sink = make(tmp_path, topics=["touch"], topics_wired=["touch", "spike"])
+    assert sink.demand() == {"touch"}
+    await sink.start()
+    await sink.consume("events", "spike", SPIKE)
+    await sink.consume("events", "touch", TOUCH)
+    await sink.stop()
+    assert [e["topic"] for e in read_lines(tmp_path / "events.jsonl")] == ["touch"]
+
+
+async def test_unwired_topic_is_warned_about(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    make(tmp_path, topics=["tuoch"], topics_wired=["touch"])
+    assert "tuoch" in caplog.text and "not wired" in caplog.text
+
+
+async def test_flushed_without_stop(tmp_path: Path) -> None:
+    sink = make(tmp_path)  # default flush_interval 0.1 s
+    await sink.start()
+    await sink.consume("events", "touch", TOUCH)
+    path = tmp_path / "events.jsonl"
+    for _ in range(200):  # generous: only the fact that it arrives is asserted
+        if path.read_text():
+            break
+        await asyncio.sleep(0.02)
+    assert len(read_lines(path)) == 1
+    await sink.stop()
+
+
+async def test_buffered_until_interval_or_stop(tmp_path: Path) -> None:
+    sink = make(tmp_path, flush_interval=60)
+    await sink.start()
+    for _ in range(1000):
+        await sink.consume("events", "touch", TOUCH)
+    await asyncio.sleep(0.05)
+    path = tmp_path / "events.jsonl"
+    assert path.read_text() == ""  # buffered: not one write per line
+    await sink.stop()
+    assert len(read_lines(path)) == 1000
+
+
+async def test_flush_every_line_and_buffer_limit(tmp_path: Path) -> None:
+    for params in (dict(flush_interval=0), dict(flush_interval=60, max_buffer=1)):
+        sink = make(tmp_path, **params)
+        await sink.start()
+        path = tmp_path / "events.jsonl"
+        for k in range(1, 4):
+            await sink.consume("events", "touch", TOUCH)
+            assert len(read_lines(path)) == k  # on disk when consume returns
+        await sink.stop()
+
+
+async def test_append_or_replace(tmp_path: Path) -> None:
+    path = tmp_path / "events.jsonl"
+    path.write_text('{"topic":"old","t":0}\n')
+    sink = make(tmp_path, append=True)
+    await sink.start()
+    await sink.consume("events", "touch", TOUCH)
+    await sink.stop()
+    assert [e["topic"] for e in read_lines(path)] == ["old", "touch"]
+    sink = make(tmp_path)
+    await sink.start()
+    await sink.stop()
+    assert read_lines(path) == []
+
+
+async def test_stdout(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sink = make(tmp_path, path="-")
+    assert sink.path is None
+    await sink.start()
+    await sink.consume("events", "touch", TOUCH)
+    await sink.consume("events", "spike", SPIKE)
+    await sink.stop()
+    out = capsys.readouterr().out.splitlines()
+    assert [json.loads(line)["topic"] for line in out] == ["touch", "spike"]
+    assert not list(tmp_path.iterdir())
+
+
+def test_output_path_that_is_a_directory(tmp_path: Path) -> None:
+    (tmp_path / "events.jsonl").mkdir()
+    with pytest.raises(UserError, match="is a directory"):
+        make(tmp_path)
+
+
+def test_output_under_a_file(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(UserError, match="not a directory"):
+        make(tmp_path, path="afile/events.jsonl")
+
+
+@pytest.mark.parametrize("field,value", [("flush_interval", -1.0), ("path", ""), ("topics", "touch"),
+                                         ("status", "maybe"), ("max_buffer", 0)])
+def test_bad_params_are_refused(field: str, value: object) -> None:
+    with pytest.raises(ValidationError) as err:
+        JsonlSink.Params(**{"path": "e.jsonl", field: value})
+    assert err.value.errors()[0]["loc"][0] == field
+
+
+def test_unknown_param() -> None:
+    with pytest.raises(ValidationError, match="flush_every"):
+        JsonlSink.Params(path="e.jsonl", flush_every=3)
