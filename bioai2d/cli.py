@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config")
     _add_set(p)
 
+    p = sub.add_parser("bench", help="benchmarks: process throughput, runtime overhead", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+
     p = sub.add_parser("plugins", help="list the installed stages, their ports and parameter schema")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     return ap
@@ -171,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.cmd == "plugins":
             return _plugins(args.json)
+        if args.cmd == "bench":
+            from . import bench
+
+            return bench.main(args.rest)
         config = load_config(args.config, args.overrides)
         if args.cmd == "validate":
             print(f"{args.config}: ok ({len(config.nodes)} nodes, {len(config.edges)} edges)")

@@ -1,0 +1,199 @@
+"""``bioai2d bench``: figures measured by commands, never by timed tests.
+
+Sub-benchmarks:
+
+* ``process``: ``bioai2d process`` throughput on a generated 4-channel 10 kHz
+  recording, in × real time, for a stock scene (default: touchpad), and the
+  bare scipy ``sosfilt`` over the same array as the floor.
+* ``overhead``: the runtime's own cost per block, with a no-op graph
+  (source → N pass-through stages → null sink) at 1 ms blocks.
+
+Ratios are what to compare: the machines are shared and noisy, so each
+figure is the best of a few repeats taken in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import registry
+from .messages import Message, SampleBlock
+from .stage import Sink, Source, StageParams, Transform
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+# ------------------------------------------------------------ no-op stages
+
+
+class _BlockSource(Source):
+    outputs = {"samples": SampleBlock}
+
+    class Params(StageParams):
+        blocks: int = 10000
+        n: int = 10
+        rate: float = 10000.0
+
+    async def run(self, emit):
+        data = np.zeros((self.params.n, 4))
+        for k in range(self.params.blocks):
+            await emit("samples", SampleBlock(k * self.params.n, self.params.rate, data=data))
+            if k % 64 == 0:
+                await asyncio.sleep(0)
+
+
+class _Pass(Transform):
+    inputs = {"samples": SampleBlock}
+    outputs = {"samples": SampleBlock}
+
+    class Params(StageParams):
+        pass
+
+    def process(self, port, msg):
+        return (("samples", msg),)
+
+
+class _Null(Sink):
+    inputs = {"events": Message}
+
+    class Params(StageParams):
+        pass
+
+    async def consume(self, port, topic, msg):
+        return None
+
+
+def _register_noop() -> None:
+    registry.register("_bench_source", _BlockSource)
+    registry.register("_bench_pass", _Pass)
+    registry.register("_bench_null", _Null)
+
+
+def _noop_config(path: Path, blocks: int, n: int, stages: int) -> Path:
+    lines = ["nodes:", f"  source: {{plugin: _bench_source, params: {{blocks: {blocks}, n: {n}}}}}"]
+    prev = "source"
+    for i in range(stages):
+        lines.append(f"  p{i}: {{plugin: _bench_pass, inputs: {{samples: {prev}.samples}}}}")
+        prev = f"p{i}"
+    lines.append(f"  sink: {{plugin: _bench_null, inputs: {{events: {prev}.samples}}}}")
+    lines.append("runtime: {watch: false}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def bench_overhead(block_ms: float = 1.0, seconds: float = 20.0, stages: int = 3, repeats: int = 3) -> dict[str, Any]:
+    from .config import load_config
+    from .runtime import Runtime
+
+    _register_noop()
+    rate = 10000.0
+    n = max(1, int(round(block_ms * 1e-3 * rate)))
+    blocks = int(seconds * rate / n)
+    out: dict[str, Any] = {"block_ms": n / rate * 1e3, "blocks": blocks, "stages": stages}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in (0, stages):
+            cfg = load_config(_noop_config(Path(tmp) / f"noop{k}.yaml", blocks, n, k))
+            best = float("inf")
+            for _ in range(repeats):
+                rt = Runtime(cfg)
+                rt.build()
+                t0 = time.perf_counter()
+                asyncio.run(rt.run())
+                best = min(best, time.perf_counter() - t0)
+            out[f"s_{k}_stages"] = best
+    per_block = out[f"s_{stages}_stages"] / blocks
+    per_hop = (out[f"s_{stages}_stages"] - out["s_0_stages"]) / blocks / max(stages, 1)
+    out["us_per_block_source_to_sink"] = out["s_0_stages"] / blocks * 1e6
+    out["us_per_block"] = per_block * 1e6
+    out["us_per_stage_hop"] = per_hop * 1e6
+    # At 1 ms blocks, the share of one core the runtime itself takes.
+    out["core_share_at_block_rate"] = per_block * rate / n
+    return out
+
+
+# ---------------------------------------------------------------- process
+
+
+def bench_process(
+    config: str | Path = REPO / "configs" / "touchpad.yaml",
+    duration: float = 60.0,
+    block: float = 0.1,
+    repeats: int = 3,
+    seed: int = 0,
+) -> dict[str, Any]:
+    from scipy.signal import sosfilt
+
+    from .config import load_config
+    from .csvio import read_csv
+    from .dsp.bandpass import design_bandpass
+    from .runtime import Runtime, for_processing
+    from .sensor.demo_recording import generate
+
+    out: dict[str, Any] = {"config": str(config), "duration_s": duration, "block_s": block}
+    with tempfile.TemporaryDirectory() as tmp:
+        rec_path = Path(tmp) / "bench.csv"
+        t0 = time.perf_counter()
+        rec = generate(duration=duration, seed=seed)
+        rec.write(rec_path)
+        out["generate_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        data = read_csv(rec_path).data
+        out["csv_read_s"] = time.perf_counter() - t0
+        cfg = for_processing(load_config(config), rec_path, Path(tmp) / "events.jsonl", block=block)
+        best = float("inf")
+        events = 0
+        for _ in range(repeats):
+            rt = Runtime(cfg)
+            t0 = time.perf_counter()
+            rt.build()  # includes reading the CSV: process pays for it too
+            asyncio.run(rt.run())
+            best = min(best, time.perf_counter() - t0)
+            events = sum(1 for _ in open(Path(tmp) / "events.jsonl"))
+        out["process_s"] = best
+        out["events"] = events
+        out["x_realtime"] = duration / best
+        out["x_realtime_excl_csv"] = duration / max(best - out["csv_read_s"], 1e-9)
+        sos = design_bandpass(50.0, 600.0, 4, 10000.0)
+        fbest = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            sosfilt(sos, data, axis=0)
+            fbest = min(fbest, time.perf_counter() - t0)
+        out["floor_sosfilt_s"] = fbest
+        out["floor_x_realtime"] = duration / fbest
+        out["scene_over_floor"] = best / fbest
+    return out
+
+
+def _print(title: str, res: dict[str, Any]) -> None:
+    print(title)
+    for k, v in res.items():
+        print(f"  {k:32s} {v:.4g}" if isinstance(v, float) else f"  {k:32s} {v}")
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="bioai2d bench")
+    sub = ap.add_subparsers(dest="which", required=True)
+    p = sub.add_parser("process", help="process-mode throughput of a scene, × real time")
+    p.add_argument("--config", default=str(REPO / "configs" / "touchpad.yaml"))
+    p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument("--block", type=float, default=0.1)
+    p.add_argument("--repeats", type=int, default=3)
+    p = sub.add_parser("overhead", help="runtime cost per block with a no-op graph")
+    p.add_argument("--block-ms", type=float, default=1.0)
+    p.add_argument("--seconds", type=float, default=20.0, help="seconds of signal pushed through")
+    p.add_argument("--stages", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args(argv)
+    if a.which == "process":
+        _print("bench process", bench_process(a.config, a.duration, a.block, a.repeats))
+    else:
+        _print("bench overhead", bench_overhead(a.block_ms, a.seconds, a.stages, a.repeats))
+    return 0

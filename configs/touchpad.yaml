@@ -1,0 +1,27 @@
+# The touchpad scene: publishes touch events only (no spikes, no classifier),
+# so everything a touchpad does not need is never computed.
+# Live it reads the replay below; `bioai2d process configs/touchpad.yaml
+# --input REC --out EVENTS.jsonl` runs the same graph over any recording.
+nodes:
+  source:
+    plugin: replay
+    params:
+      path: ../data/demo.csv
+      speed: 1.0
+      loop: true
+      block: 0.01
+  filter:
+    plugin: bandpass
+    inputs: {samples: source.samples}
+  spikes:
+    plugin: spike_detector
+    inputs: {samples: filter.filtered}
+  locator:
+    plugin: locator
+    inputs: {spike: spikes.spike}
+    params: {method: ratio}
+  ws:
+    plugin: websocket
+    inputs:
+      events: [locator.touch]
+    params: {host: 127.0.0.1, port: 8765}

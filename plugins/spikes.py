@@ -1,0 +1,138 @@
+"""Spike detector stage: the seed's "valid peaks" on the bandpassed channels.
+
+A thin adapter over :class:`bioai2d.dsp.spikes.SpikeDetector` (see there for
+the algorithm). Millisecond parameters are turned into samples at the first
+block, when the rate is known. Emits one :class:`~bioai2d.messages.Spike` per
+valid pulse, at its peak sample index; with no touch it emits nothing, which
+is what keeps everything downstream idle. A serial gap (an index jump) is
+handled by index: the missing samples count as quiet, and the noise windows
+stay aligned to absolute indices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from pydantic import Field
+
+from bioai2d.dsp.spikes import DetectorConfig, DetectorState, SpikeDetector as _Kernel, SpikeEvent
+from bioai2d.errors import InputError
+from bioai2d.messages import Message, SampleBlock, Spike
+from bioai2d.stage import Emitted, StageContext, StageParams, Transform
+
+
+@dataclass(frozen=True)
+class DetectorHandover:
+    """What a SpikeDetector hands its successor: rate, config and a private copy of its state."""
+
+    rate: float
+    config: DetectorConfig
+    state: DetectorState
+
+
+class SpikeDetector(Transform):
+    description: ClassVar[str] = "valid-peak detector: pulses coincident on the four channels"
+    inputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock}
+    outputs: ClassVar[dict[str, type[Message]]] = {"spike": Spike}
+
+    class Params(StageParams):
+        threshold: float = Field(
+            5.0, gt=0, allow_inf_nan=False, description="detection threshold on |sum|, in noise sigmas"
+        )
+        refractory_ms: float = Field(
+            5.0,
+            gt=0,
+            le=1000,
+            allow_inf_nan=False,
+            description="above-threshold runs closer than this merge into one pulse (ms)",
+        )
+        noise_window_ms: float = Field(
+            200.0, gt=0, le=60000, allow_inf_nan=False, description="noise-estimation window length (ms)"
+        )
+        noise_windows: int = Field(5, ge=1, le=100, description="noise = median over this many past windows")
+        min_channel_snr: float = Field(
+            3.0,
+            ge=0,
+            allow_inf_nan=False,
+            description="every channel at the peak must exceed this many of its noise sigmas",
+        )
+        floor: float = Field(
+            1e-3, ge=0, allow_inf_nan=False, description="absolute minimum threshold on |sum| (V)"
+        )
+
+    def __init__(self, params: StageParams, ctx: StageContext):
+        super().__init__(params, ctx)
+        self._rate: float | None = None
+        self._kernel: _Kernel | None = None
+
+    def _config(self, rate: float) -> DetectorConfig:
+        p = self.params
+        return DetectorConfig.from_ms(
+            rate,
+            threshold=p.threshold,
+            refractory_ms=p.refractory_ms,
+            noise_window_ms=p.noise_window_ms,
+            noise_windows=p.noise_windows,
+            min_channel_snr=p.min_channel_snr,
+            floor=p.floor,
+        )
+
+    def _spikes(self, events: list[SpikeEvent]) -> Emitted:
+        rate = self._rate
+        return [
+            (
+                "spike",
+                Spike(index=e.index, rate=rate, amplitudes=e.amplitudes, snr=e.snr, noise=e.noise),
+            )
+            for e in events
+        ]
+
+    def process(self, port: str, msg: Message) -> Emitted:
+        if not isinstance(msg, SampleBlock):
+            raise InputError(f"{self.ctx.node}: expected a SampleBlock on {port!r}, got {type(msg).__name__}")
+        if self._kernel is None:
+            if msg.data.ndim != 2 or msg.data.shape[1] != 4:
+                raise InputError(
+                    f"{self.ctx.node}: the spike detector needs 4 channels (one per electrode), "
+                    f"got data of shape {msg.data.shape}"
+                )
+            self._rate = float(msg.rate)
+            self._kernel = _Kernel(self._config(self._rate), channels=4)
+        elif msg.rate != self._rate:
+            raise InputError(
+                f"{self.ctx.node}: sample rate changed from {self._rate:g} to {msg.rate:g} Hz mid-stream"
+            )
+        return self._spikes(self._kernel.step(msg.index, msg.data))
+
+    def flush(self) -> Emitted:
+        if self._kernel is None:
+            return []
+        return self._spikes(self._kernel.flush())
+
+    # ------------------------------------------------------------ hot-swap
+    def state(self) -> Any:
+        if self._kernel is None:
+            return None
+        return DetectorHandover(self._rate, self._kernel.config, self._kernel.state.copy())
+
+    def restore(self, state: Any) -> None:
+        """Continue a predecessor's stream: same params give identical events.
+
+        Changed params take effect from the next block; the open pulse and the
+        noise history carry over (a new noise window length restarts the
+        estimate, with one window of warm-up).
+        """
+        if not isinstance(state, DetectorHandover):
+            return
+        self._rate = state.rate
+        self._kernel = _Kernel(self._config(state.rate), channels=state.state.channels)
+        self._kernel.adopt(state.state)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Health counters: input values treated as 0, pulses rejected, spikes emitted."""
+        if self._kernel is None:
+            return {"non_finite": 0, "rejected": 0, "emitted": 0}
+        st = self._kernel.state
+        return {"non_finite": st.non_finite, "rejected": st.rejected, "emitted": st.emitted}

@@ -1,0 +1,338 @@
+"""Spike detector: coincidence, refractory merging, noise estimate, split invariance, hot-swap, demo P/R."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import numpy as np
+import pydantic
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from bioai2d.dsp.bandpass import BandpassFilter
+from bioai2d.dsp.spikes import DetectorConfig, SpikeDetector
+from bioai2d.errors import ConfigError, InputError
+from bioai2d.messages import SampleBlock, Spike
+from bioai2d.sensor.demo_recording import generate, ricker
+from bioai2d.stage import StageContext
+from bioai2d_plugins.bandpass import Bandpass
+from bioai2d_plugins.spikes import SpikeDetector as SpikeStage
+
+RATE = 10000.0
+SHARES = np.array([0.3, 0.2, 0.3, 0.2])
+# small windows so that short test signals exercise many window boundaries
+CFG = DetectorConfig(threshold=6.0, refractory=20, window=128, history=3, min_channel_snr=3.0, floor=1e-4)
+
+
+def _pulse_train(n: int, peaks, amps, seed: int = 0, noise: float = 1e-3, shares=SHARES) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0, noise, (n, 4))
+    offs = np.arange(-30, 31)
+    shape = ricker(offs / RATE, 0.4e-3)
+    for p, a in zip(peaks, amps):
+        rows = p + offs
+        ok = (rows >= 0) & (rows < n)
+        x[rows[ok]] += a * shape[ok, None] * np.asarray(shares)[None, :]
+    return x
+
+
+def _events(det: SpikeDetector, x: np.ndarray, sizes, start: int = 0):
+    out, i = [], 0
+    for s in list(sizes) + [len(x)]:
+        if i >= len(x):
+            break
+        out += det.step(start + i, x[i : i + s])
+        i += s
+    return out + det.flush()
+
+
+def _key(events):
+    return [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in events]
+
+
+@functools.lru_cache(maxsize=1)
+def _train():
+    rng = np.random.default_rng(7)
+    # pulses at least 61 samples apart: their above-threshold runs (~+-14 samples)
+    # stay more than the refractory time (20 samples) apart
+    # (about 30 per 1000 samples - as dense as 40 pulses/s of a few ms each)
+    peaks = np.sort(rng.choice(np.arange(200, 5900, 61), 28, replace=False))
+    amps = rng.uniform(0.05, 0.3, peaks.size) * rng.choice([-1, 1], peaks.size)
+    return peaks, amps, _pulse_train(6000, peaks, amps, seed=8)
+
+
+def test_finds_pulses_at_their_peaks_with_channel_amplitudes():
+    peaks, amps, x = _train()
+    ev = _events(SpikeDetector(CFG), x, [len(x)])
+    got = np.array([e.index for e in ev])
+    assert np.array_equal(got, peaks[peaks >= CFG.window])  # window 0 is the noise warm-up
+    for e in ev:
+        a = np.array(e.amplitudes)
+        assert np.array_equal(a, x[e.index])  # the channel values at the peak
+        s = a.sum()
+        assert np.all(np.sign(a) == np.sign(s))
+        assert e.snr == pytest.approx(abs(s) / e.noise)
+        # sum of 4 channels of 1 mV is 2 mV; a MAD estimate over windows that
+        # contain pulses is inflated somewhat (here ~25 % of samples are pulse)
+        assert 1.6e-3 < e.noise < 3.2e-3
+        assert np.all((0.8e-3 < np.array(e.channel_noise)) & (np.array(e.channel_noise) < 1.6e-3))
+        # each channel carries its share of the pulse, up to the 1 mV channel noise
+        assert np.all(np.abs(a - SHARES * s) < 5e-3)
+
+
+def test_noise_estimate_is_robust_and_tracks_level():
+    n = 4000
+    x = _pulse_train(n, [], [], seed=1, noise=1e-3)
+    x[2000:] *= 10  # the noise rises tenfold
+    det = SpikeDetector(CFG)
+    det.step(0, x)
+    sig_sum = det._noise()[0]
+    assert sig_sum == pytest.approx(2e-2, rel=0.3)
+    # pulses a third of the time barely move a MAD estimate
+    peaks = np.arange(100, 4000, 150)
+    y = _pulse_train(n, peaks, np.full(peaks.size, 0.5), seed=2)
+    det2 = SpikeDetector(CFG)
+    det2.step(0, y)
+    assert det2._noise()[0] == pytest.approx(2e-3, rel=0.5)
+
+
+def test_rejects_pulses_not_coincident_on_all_channels():
+    n = 1500
+    peaks = [300, 600, 900, 1200]
+    x = _pulse_train(n, peaks[:1], [0.2], seed=3)
+    x += _pulse_train(n, peaks[1:2], [0.2], seed=4, noise=0, shares=[0.5, 0.5, 0.0, 0.0])  # two channels only
+    x += _pulse_train(n, peaks[2:3], [0.2], seed=5, noise=0, shares=[0.6, 0.3, 0.3, -0.2])  # mixed sign
+    x += _pulse_train(n, peaks[3:], [-0.2], seed=6, noise=0)
+    det = SpikeDetector(CFG)
+    ev = _events(det, x, [n])
+    assert [e.index for e in ev] == [300, 1200]
+    assert det.state.rejected == 2
+
+
+def test_refractory_merges_close_runs_into_the_larger_peak():
+    n = 2000
+    x = _pulse_train(n, [500, 512, 900, 960], [0.1, 0.3, 0.3, 0.1], seed=9)
+    ev = _events(SpikeDetector(CFG), x, [n])
+    # 500/512 are within 20 samples (one pulse, peak at the bigger); 900/960 are not
+    assert [e.index for e in ev] == [512, 900, 960]
+
+
+def test_floor_is_an_absolute_minimum():
+    peaks, amps, x = _train()
+    loud = DetectorConfig(**{**CFG.__dict__, "floor": 10.0})
+    assert _events(SpikeDetector(loud), x, [len(x)]) == []
+
+
+def test_warm_up_detects_nothing_before_the_first_window():
+    x = _pulse_train(400, [20, 100, 300], [0.3, 0.3, 0.3], seed=10)
+    ev = _events(SpikeDetector(CFG), x, [len(x)])
+    assert [e.index for e in ev] == [300]
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    sizes=st.lists(st.integers(min_value=1, max_value=6000), min_size=1, max_size=80),
+    start=st.sampled_from([0, 5, 127, 128, 1000]),
+)
+def test_identical_events_for_any_split(sizes, start):
+    _, _, x = _train()
+    ref = _key(_events(SpikeDetector(CFG), x, [len(x)], start))
+    assert len(ref) > 20
+    assert _key(_events(SpikeDetector(CFG), x, sizes, start)) == ref
+
+
+def test_one_sample_blocks_identical():
+    _, _, x = _train()
+    ref = _key(_events(SpikeDetector(CFG), x, [len(x)]))
+    assert _key(_events(SpikeDetector(CFG), x, [1] * len(x))) == ref
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    gaps=st.lists(st.tuples(st.integers(1, 1500), st.integers(0, 400)), min_size=1, max_size=8),
+    cuts=st.lists(st.integers(1, 800), min_size=1, max_size=40),
+)
+def test_identical_events_with_serial_gaps_for_any_split(gaps, cuts):
+    """Missing samples (an index jump) are handled the same whatever the blocks."""
+    _, _, x = _train()
+    # chunks of the signal at increasing indices with jumps between them
+    chunks, i, idx = [], 0, 0
+    for length, jump in gaps:
+        if i >= len(x):
+            break
+        chunks.append((idx, x[i : i + length]))
+        idx += min(length, len(x) - i) + jump
+        i += length
+    ref_det, det = SpikeDetector(CFG), SpikeDetector(CFG)
+    ref, got = [], []
+    c = itertools.cycle(cuts)
+    for start, chunk in chunks:
+        ref += ref_det.step(start, chunk)
+        j = 0
+        while j < len(chunk):
+            k = next(c)
+            got += det.step(start + j, chunk[j : j + k])
+            j += k
+    assert _key(ref + ref_det.flush()) == _key(got + det.flush())
+
+
+def test_gaps_in_the_index_are_handled():
+    _, _, x = _train()
+    det = SpikeDetector(CFG)
+    ev = det.step(0, x[:1000]) + det.step(1500, x[1000:]) + det.flush()
+    assert all(np.isfinite(e.snr) for e in ev)
+    with pytest.raises(InputError):
+        det.step(10, x[:5])  # going back in time
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e300])
+def test_bad_samples_are_zeroed_and_counted(bad):
+    peaks, amps, x = _train()
+    x = x.copy()
+    x[500:700] = bad
+    x[1000, 2] = bad
+    det = SpikeDetector(CFG)
+    ev = _events(det, x, [333] * 20)
+    assert det.state.non_finite == 801
+    for e in ev:
+        assert np.all(np.isfinite(e.amplitudes)) and np.isfinite(e.snr) and np.isfinite(e.noise)
+
+
+def test_silence_and_huge_values_give_finite_events():
+    x = np.zeros((500, 4))
+    x[300] = [1e5, 1e5, 1e5, 1e5]  # a blip in digital silence: zero noise estimate
+    det = SpikeDetector(CFG)
+    ev = _events(det, x, [100] * 5)
+    assert [e.index for e in ev] == [300]
+    assert np.isfinite(ev[0].snr) and ev[0].snr > 0
+    assert np.isfinite(ev[0].noise)
+
+
+def test_config_errors_name_the_field():
+    for kw, field in [
+        (dict(threshold=0), "threshold"),
+        (dict(refractory=0), "refractory"),
+        (dict(window=2), "window"),
+        (dict(history=0), "history"),
+        (dict(min_channel_snr=-1), "min_channel_snr"),
+        (dict(floor=float("nan")), "floor"),
+    ]:
+        with pytest.raises(ConfigError, match=field):
+            DetectorConfig(**kw)
+    P = SpikeStage.Params
+    for kw, field in [
+        (dict(threshold=-1), "threshold"),
+        (dict(refractory_ms=0), "refractory_ms"),
+        (dict(noise_window_ms=float("inf")), "noise_window_ms"),
+        (dict(min_channel_snr=-0.5), "min_channel_snr"),
+        (dict(floor=-1), "floor"),
+        (dict(treshold=5), "treshold"),
+    ]:
+        with pytest.raises(pydantic.ValidationError) as ei:
+            P(**kw)
+        assert field in {str(loc) for e in ei.value.errors() for loc in e["loc"]}
+
+
+def _stage(**kw) -> SpikeStage:
+    return SpikeStage(SpikeStage.Params(**kw), StageContext(node="spikes"))
+
+
+STAGE_KW = dict(threshold=6.0, refractory_ms=2.0, noise_window_ms=12.8, noise_windows=3, floor=1e-4)
+
+
+def _stage_run(stage, x, sizes, start=0):
+    out, i = [], 0
+    for s in list(sizes) + [len(x)]:
+        if i >= len(x):
+            break
+        out += [m for _, m in stage.process("samples", SampleBlock(index=start + i, rate=RATE, data=x[i : i + s]))]
+        i += s
+    return out + [m for _, m in stage.flush()]
+
+
+@settings(max_examples=50, deadline=None)
+@given(sizes=st.lists(st.integers(min_value=1, max_value=6000), min_size=1, max_size=60))
+def test_stage_split_invariant_and_messages(sizes):
+    _, _, x = _train()
+    ref = _stage_run(_stage(**STAGE_KW), x, [len(x)])
+    assert len(ref) > 20 and all(isinstance(m, Spike) and m.rate == RATE for m in ref)
+    assert _stage_run(_stage(**STAGE_KW), x, sizes) == ref
+
+
+def test_stage_needs_four_channels():
+    with pytest.raises(InputError):
+        list(_stage().process("samples", SampleBlock(index=0, rate=RATE, data=np.zeros((10, 3)))))
+
+
+@pytest.mark.parametrize("cut", [400, 512, 1301, 5999])  # 512 is inside a merged pulse
+def test_hot_swap_mid_stream_identical(cut):
+    _, _, x = _train()
+    x = x.copy()
+    x[505:520] += x[505:520]  # make sure some pulse straddles a cut
+    ref = _stage_run(_stage(**STAGE_KW), x, [len(x)])
+    a = _stage(**STAGE_KW)
+    first = [m for _, m in a.process("samples", SampleBlock(index=0, rate=RATE, data=x[:cut]))]
+    snap = a.state()
+    a.process("samples", SampleBlock(index=cut, rate=RATE, data=x[cut:]))  # the old one runs on: no effect
+    b = _stage(**STAGE_KW)
+    b.restore(snap)
+    rest = _stage_run(b, x[cut:], [len(x)], start=cut)
+    assert first + rest == ref
+
+
+# ------------------------------------------------------------------ demo
+@functools.lru_cache(maxsize=1)
+def _demo_events():
+    rec = generate()
+    bp = Bandpass(Bandpass.Params(), StageContext(node="filter"))
+    det = _stage()
+    spikes = []
+    for i in range(0, rec.samples.shape[0], 1000):  # 0.1 s blocks
+        blk = SampleBlock(index=i, rate=rec.rate, data=rec.samples[i : i + 1000])
+        for _, f in bp.process("samples", blk):
+            spikes += [m for _, m in det.process("samples", f)]
+    spikes += [m for _, m in det.flush()]
+    return rec, spikes
+
+
+def _filter_lag(rec) -> int:
+    """Where the bandpassed pulse peaks relative to the raw pulse's peak (samples)."""
+    offs = np.arange(-200, 400)
+    raw = ricker(offs / rec.rate, 0.6e-3)
+    y = BandpassFilter(rec.rate).process(np.column_stack([raw] * 1))[:, 0]
+    return int(offs[np.argmax(np.abs(y))] - offs[np.argmax(np.abs(raw))])
+
+
+def match(truth_idx: np.ndarray, got_idx: np.ndarray, tol: int):
+    """Greedy one-to-one matching in time order; returns (pairs, recall, precision)."""
+    pairs, used = [], set()
+    for k, t in enumerate(truth_idx):
+        j = int(np.searchsorted(got_idx, t - tol))
+        while j < got_idx.size and got_idx[j] <= t + tol:
+            if j not in used:
+                used.add(j)
+                pairs.append((k, j))
+                break
+            j += 1
+    recall = len(pairs) / max(1, truth_idx.size)
+    precision = len(pairs) / max(1, got_idx.size)
+    return pairs, recall, precision
+
+
+def test_detector_finds_the_demo_recordings_pulses():
+    rec, spikes = _demo_events()
+    lag = _filter_lag(rec)
+    assert 0 <= lag <= 20  # the causal bandpass delays the peak by ~1 ms
+    got = np.array([s.index for s in spikes])
+    tol = int(round(1.5e-3 * rec.rate))  # +-1.5 ms around the delayed true peak
+    pairs, recall, precision = match(rec.truth_index + lag, got, tol)
+    print(f"demo: {rec.truth_t.size} true pulses, {got.size} spikes, recall {recall:.4f}, "
+          f"precision {precision:.4f} (lag {lag / rec.rate * 1e3:.1f} ms, tol {tol / rec.rate * 1e3:.1f} ms)")
+    assert recall >= 0.98
+    assert precision >= 0.98
+    # nothing at all outside the touches
+    quiet = np.ones(rec.samples.shape[0], bool)
+    for seg in rec.segments:
+        quiet[int(seg.t_start * rec.rate) : int(seg.t_end * rec.rate) + 200] = False
+    assert not quiet[got].any()
