@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib
 import json
 import logging
 import os
@@ -28,6 +29,13 @@ def _add_set(p: argparse.ArgumentParser) -> None:
         "--set", dest="overrides", action="append", default=[], metavar="NODE.PARAM=VALUE",
         help="override a node's param (YAML-typed value); may repeat",
     )
+
+
+#: Further subcommands, each in its own module (imported only when listed or
+#: run) exposing ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
+#: A user mistake raises UserError there, like everywhere else.
+COMMANDS: dict[str, str] = {
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plugins", help="list the installed stages, their ports and parameter schema")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+
+    for name, module in COMMANDS.items():
+        mod = importlib.import_module(module)
+        mod.add_arguments(sub.add_parser(name, help=mod.HELP))
     return ap
 
 
@@ -178,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
             from . import bench
 
             return bench.main(args.rest)
+        if args.cmd in COMMANDS:
+            return int(importlib.import_module(COMMANDS[args.cmd]).run(args))
         config = load_config(args.config, args.overrides)
         if args.cmd == "validate":
             print(f"{args.config}: ok ({len(config.nodes)} nodes, {len(config.edges)} edges)")
