@@ -136,3 +136,40 @@ class SpikeCount(Transform):
 
 
 registry.register("t_spikecount", SpikeCount)
+
+
+class SplitSource(Source):
+    """Emits a fixed array in blocks whose sizes cycle through ``splits``."""
+
+    outputs = {"samples": SampleBlock}
+    arrays: ClassVar[dict[str, np.ndarray]] = {}
+
+    class Params(StageParams):
+        key: str
+        rate: float = 10000.0
+        splits: list[int] = [100]
+
+    def __init__(self, params, ctx):
+        super().__init__(params, ctx)
+        self.pos = 0
+
+    async def run(self, emit):
+        data = SplitSource.arrays[self.params.key]
+        k = 0
+        while self.pos < len(data):
+            n = self.params.splits[k % len(self.params.splits)]
+            k += 1
+            block = data[self.pos:self.pos + n]
+            await emit("samples", SampleBlock(self.pos, self.params.rate, data=block))
+            self.pos += len(block)
+            if k % 256 == 0:
+                await asyncio.sleep(0)
+
+    def state(self):
+        return self.pos
+
+    def restore(self, state):
+        self.pos = state
+
+
+registry.register("t_split", SplitSource)

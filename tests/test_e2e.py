@@ -136,7 +136,7 @@ def test_plugins_lists_ports_and_params():
 # ------------------------------------------------------------------- live
 
 
-def scene(tmp_path, csv, *, speed, loop, order=4, extra=""):
+def scene(tmp_path, csv, *, speed, loop, order=4, extra="", watch=False):
     text = textwrap.dedent(f"""\
         nodes:
           source:
@@ -156,7 +156,7 @@ def scene(tmp_path, csv, *, speed, loop, order=4, extra=""):
             plugin: websocket
             inputs: {{events: [locator.touch, spikes.spike]}}
             params: {{port: 0, port_file: ws.port{extra}}}
-        runtime: {{watch: false}}
+        runtime: {{watch: {str(watch).lower()}, watch_interval: 0.2}}
         """)
     p = tmp_path / "live.yaml"
     p.write_text(text)
@@ -290,6 +290,29 @@ async def test_sighup_reload_keeps_clients_and_rejects_a_bad_config(recording, t
             assert done["changed"] == ["filter"]
             await touches_continue(ws)  # same connection, events still flowing
         d.signal(signal.SIGINT)
+        assert d.wait() == 0
+    finally:
+        d.kill()
+
+
+async def test_editing_the_config_file_hot_reloads_without_a_signal(recording, tmp_path):
+    rec, csv = recording
+    cfg = scene(tmp_path, csv, speed=1.0, loop=True, watch=True)
+    d = Daemon(cfg)
+    try:
+        async with connect(f"ws://127.0.0.1:{await d.port()}") as ws:
+            await recv_json(ws)
+            await subscribe(ws, ["touch", "status"])
+            cfg.write_text(cfg.read_text().replace("params: {order: 4}", "params: {order: 3}"))
+            while True:
+                msg = await recv_json(ws, timeout=15)
+                if msg.get("topic") == "status" and msg.get("kind") == "reload":
+                    break
+            assert msg["changed"] == ["filter"] and msg["added"] == [] and msg["removed"] == []
+            got = 0
+            while got < 3:  # still connected, touches still flowing
+                got += (await recv_json(ws, timeout=15)).get("topic") == "touch"
+        d.signal(signal.SIGTERM)
         assert d.wait() == 0
     finally:
         d.kill()
