@@ -147,20 +147,24 @@ def bench_process(
         data = read_csv(rec_path).data
         out["csv_read_s"] = time.perf_counter() - t0
         cfg = for_processing(load_config(config), rec_path, Path(tmp) / "events.jsonl", block=block)
-        best = float("inf")
+        # The first run reads the CSV (as `bioai2d process` does); the replay
+        # caches the parsed file, so the later runs time the graph alone.
+        times = []
         events = 0
-        for _ in range(repeats):
+        for _ in range(max(repeats, 2)):
             rt = Runtime(cfg)
             t0 = time.perf_counter()
-            rt.build()  # includes reading the CSV: process pays for it too
+            rt.build()
             asyncio.run(rt.run())
-            best = min(best, time.perf_counter() - t0)
+            times.append(time.perf_counter() - t0)
             events = sum(1 for _ in open(Path(tmp) / "events.jsonl"))
-        out["process_s"] = best
+        best = min(times[1:])
         out["events"] = events
-        out["x_realtime"] = duration / best
-        out["x_realtime_excl_csv"] = duration / max(best - out["csv_read_s"], 1e-9)
-        sos = design_bandpass(50.0, 600.0, 4, 10000.0)
+        out["process_with_csv_read_s"] = times[0]
+        out["x_realtime_with_csv_read"] = duration / times[0]
+        out["graph_s"] = best
+        out["x_realtime_graph"] = duration / best
+        sos = design_bandpass(10000.0, 50.0, 600.0, 4)
         fbest = float("inf")
         for _ in range(repeats):
             t0 = time.perf_counter()

@@ -316,3 +316,37 @@ async def test_editing_the_config_file_hot_reloads_without_a_signal(recording, t
         assert d.wait() == 0
     finally:
         d.kill()
+
+
+async def test_client_subscriptions_drive_what_runs(recording, tmp_path):
+    """With nobody subscribed to touch or spike the DSP stages idle; a subscription wakes them."""
+    rec, csv = recording
+    d = Daemon(scene(tmp_path, csv, speed=1.0, loop=True))
+
+    async def demand_status(ws):
+        while True:
+            msg = await recv_json(ws, timeout=15)
+            if msg.get("topic") == "status" and msg.get("kind") == "demand":
+                return msg
+
+    try:
+        async with connect(f"ws://127.0.0.1:{await d.port()}") as ws:
+            await recv_json(ws)
+            await subscribe(ws, ["status"])
+            await subscribe(ws, ["touch"])
+            woke = await demand_status(ws)
+            assert {"filter", "spikes", "locator"} <= set(woke["active"])
+            await subscribe(ws, ["touch"])
+            await ws.send(json.dumps({"op": "unsubscribe", "topics": ["touch"]}))
+            slept = await demand_status(ws)
+            assert {"filter", "spikes", "locator"} <= set(slept["idle"])
+            # Unknown topics are refused and the connection stays usable.
+            await ws.send(json.dumps({"op": "subscribe", "topics": ["nonsense"]}))
+            while (msg := await recv_json(ws))["op"] != "error":
+                pass
+            assert "nonsense" in msg["error"]
+            assert (await subscribe(ws, ["spike"]))["topics"] == ["spike", "status"]
+        d.signal(signal.SIGTERM)
+        assert d.wait() == 0
+    finally:
+        d.kill()
