@@ -14,11 +14,12 @@ lossless edges simply back up meanwhile).
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, AsyncIterator, Callable
 
 from ..config import EdgeSpec, GraphConfig, NodeSpec
 from ..errors import Bioai2dError, UserError
@@ -251,17 +252,25 @@ class Runtime:
         if isinstance(fresh, Sink):
             self._demand_changed()
 
-    async def _call(self, node: Node, fn: Callable[..., Any], *args: Any) -> list[tuple[str, Message]]:
+    async def _call(self, node: Node, fn: Callable[..., Any], *args: Any, count: bool = True) -> list[tuple[str, Message]]:
+        """Run one stage call under supervision: time it, count it, recover if it raises.
+
+        ``fn`` is a transform's process/flush (returning emitted pairs) or a
+        sink's consume (a coroutine).
+        """
         t0 = time.perf_counter()
         try:
             if getattr(node.stage, "offload", False):
                 out = await asyncio.to_thread(lambda: list(fn(*args)))
             else:
-                out = list(fn(*args))
+                out = fn(*args)
+                if inspect.isawaitable(out):
+                    out = await out
+                out = list(out) if out else []
         except Exception as exc:
             await self._recover(node, exc)
             return []
-        if fn.__name__ == "process":  # flush() is not a call on a message
+        if count:
             node.stats.calls += 1
         node.stats.busy_s += time.perf_counter() - t0
         node.failures = 0
@@ -269,58 +278,47 @@ class Runtime:
 
     # ------------------------------------------------------------- node tasks
 
-    async def _transform_loop(self, node: Node) -> None:
+    async def _messages(self, node: Node) -> AsyncIterator[tuple[Edge, Message]]:
+        """A node's input messages until every in-edge has ended.
+
+        A message is settled (no longer in flight) once the consumer asks for
+        the next one, i.e. after it has been processed and its outputs queued.
+        """
         pending = {id(e) for e in node.in_edges}
-        while True:
+        while pending:
             edge, msg = await node.inbox.get()
             try:
                 if msg is EOS:
                     pending.discard(id(edge))
-                    if pending:
-                        continue
-                    stage = node.stage
-                    assert isinstance(stage, Transform)
-                    for port, m in await self._call(node, stage.flush):
-                        await self._emit(node, port, m)
-                    self._send_eos(node)
-                    return
-                if not node.active:
-                    node.stats.skipped += 1
-                    continue
-                stage = node.stage
-                assert isinstance(stage, Transform)
-                for port, m in await self._call(node, stage.process, edge.dst_port, msg):
-                    await self._emit(node, port, m)
+                else:
+                    yield edge, msg
             finally:
                 self._settle()
 
+    async def _transform_loop(self, node: Node) -> None:
+        async for edge, msg in self._messages(node):
+            if not node.active:
+                node.stats.skipped += 1
+                continue
+            stage = node.stage
+            assert isinstance(stage, Transform)
+            for port, m in await self._call(node, stage.process, edge.dst_port, msg):
+                await self._emit(node, port, m)
+        stage = node.stage
+        assert isinstance(stage, Transform)
+        for port, m in await self._call(node, stage.flush, count=False):
+            await self._emit(node, port, m)
+        self._send_eos(node)
+
     async def _sink_loop(self, node: Node) -> None:
-        pending = {id(e) for e in node.in_edges}
-        while True:
-            edge, msg = await node.inbox.get()
-            try:
-                if msg is EOS:
-                    pending.discard(id(edge))
-                    if not pending:
-                        node.finished = True
-                        return
-                    continue
-                if node.demand is not None and edge.topic not in node.demand:
-                    node.stats.skipped += 1
-                    continue
-                stage = node.stage
-                assert isinstance(stage, Sink)
-                t0 = time.perf_counter()
-                try:
-                    await stage.consume(edge.dst_port, edge.topic, msg)
-                except Exception as exc:
-                    await self._recover(node, exc)
-                else:
-                    node.stats.calls += 1
-                    node.stats.busy_s += time.perf_counter() - t0
-                    node.failures = 0
-            finally:
-                self._settle()
+        async for edge, msg in self._messages(node):
+            if node.demand is not None and edge.topic not in node.demand:
+                node.stats.skipped += 1
+                continue
+            stage = node.stage
+            assert isinstance(stage, Sink)
+            await self._call(node, stage.consume, edge.dst_port, edge.topic, msg)
+        node.finished = True
 
     async def _source_loop(self, node: Node) -> None:
         emit = lambda port, msg, _n=node.name: self._source_emit(_n, port, msg)  # noqa: E731
