@@ -140,6 +140,48 @@ class Status(Message):
         return {"node": self.node, "kind": self.kind, "wall": self.wall, **self.detail}
 
 
+@dataclass(frozen=True, slots=True)
+class Classified(Message):
+    """A classifier's verdict on one gesture episode (or one window of it).
+
+    ``index`` is the episode's end (when the verdict could be made); ``start``
+    its first sample. ``probs`` pairs every label with its probability (they
+    sum to 1); ``label`` is the most probable. ``joint`` is the most probable
+    of the gesture x emotion labels (e.g. ``"stroke/positive"``) and
+    ``joint_prob`` its probability.
+    """
+
+    topic: ClassVar[str] = "classified"
+    label: str = ""
+    probs: tuple[tuple[str, float], ...] = ()
+    start: int = 0
+    joint: str = ""
+    joint_prob: float = 0.0
+
+    def payload(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "probs": {k: _finite(v) for k, v in self.probs},
+            "t_start": self.start / self.rate,
+            "joint": self.joint,
+            "joint_prob": _finite(self.joint_prob),
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class Gesture(Classified):
+    """Which of the 8 gestures (touch, pat, stroke, slap, push, tickle, press, knock)."""
+
+    topic: ClassVar[str] = "gesture"
+
+
+@dataclass(frozen=True, slots=True)
+class Emotion(Classified):
+    """Which coarse emotion (positive, neutral, negative) the touch carries."""
+
+    topic: ClassVar[str] = "emotion"
+
+
 def encode_event(msg: Message, topic: str | None = None) -> str:
     """The one JSON encoding of an event (websocket frames and JSON lines alike)."""
     return json.dumps(msg.to_event(topic), separators=(",", ":"), allow_nan=False)
