@@ -1,0 +1,59 @@
+# The robot dog scene (issue 6): touches in, the owner's mood and the dog's
+# response out, over the websocket (topics: touch, mood, action, status).
+#
+#   source -> filter -> spikes -> locator ----------------------------> ws (touch)
+#                                   (classifier) -> agent ------------> ws (mood, action)
+#
+# The classifier stage (issue 5: gesture + emotion from each touch episode)
+# is not built yet, so its node is left out and the agent's two inputs are
+# deliberately empty lists: the scene validates and runs (touch events flow),
+# and the agent answers as soon as the classifier is wired in:
+#     agent: {inputs: {gesture: classifier.gesture, emotion: classifier.emotion}}
+#
+# The agent's backend is the embedded `rules` (deterministic, no network).
+# For an LLM, any OpenAI-compatible server:
+#     bioai2d run configs/robot_dog.yaml --set agent.backend=openai
+# with OPENAI_API_KEY (and OPENAI_BASE_URL / OPENAI_MODEL) in the environment;
+# for a local llama.cpp / Ollama server without a key see backends.openai below.
+nodes:
+  source:
+    plugin: replay
+    params:
+      path: ../data/demo.csv
+      speed: 1.0
+      loop: true
+      block: 0.01
+  filter:
+    plugin: bandpass
+    inputs: {samples: source.samples}
+  spikes:
+    plugin: spike_detector
+    inputs: {samples: filter.filtered}
+  locator:
+    plugin: locator
+    inputs: {spike: spikes.spike}
+    params: {method: ratio}
+  agent:
+    plugin: agent
+    # Wire the classifier here (see above). The agent never holds the
+    # classifier up: its process() only decides, the LLM call runs on the
+    # agent's own task, and at most one request waits.
+    inputs: {gesture: [], emotion: []}
+    params:
+      backend: rules
+      context_file: contexts/home_from_work.yaml
+      backends:
+        openai:
+          # base_url: http://127.0.0.1:8080/v1   # llama.cpp; Ollama: http://127.0.0.1:11434/v1
+          # require_api_key: false                # local servers take no key
+          timeout_s: 10
+          retries: 2
+      policy:
+        debounce_s: 0.25
+        max_per_minute: 20
+        max_per_session: 1000
+  ws:
+    plugin: websocket
+    inputs:
+      events: [locator.touch, agent.mood, agent.action]
+    params: {host: 127.0.0.1, port: 8765}
