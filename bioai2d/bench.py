@@ -7,6 +7,9 @@ Sub-benchmarks:
   bare scipy ``sosfilt`` over the same array as the floor.
 * ``overhead``: the runtime's own cost per block, with a no-op graph
   (source → N pass-through stages → null sink) at 1 ms blocks.
+* ``serial``: the ``serial`` source at 4 channels × 10 kHz over a pty fed by
+  ``bioai2d emulate-device``: frames/s, lost frames, parse CPU share
+  (see :mod:`bioai2d.serialbench`).
 
 Ratios are what to compare: the machines are shared and noisy, so each
 figure is the best of a few repeats taken in the same run.
@@ -195,7 +198,18 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="seconds of signal pushed through")
     p.add_argument("--stages", type=int, default=3)
     p.add_argument("--repeats", type=int, default=3)
+    p = sub.add_parser("serial", help="serial source over a pty at full rate: lost frames, parse CPU share")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--rate", type=float, default=10000.0)
+    p.add_argument("--frame", type=int, default=10, help="samples per frame")
+    p.add_argument("--mode", choices=("binary", "line"), default="binary")
+    p.add_argument("--poll", type=float, default=0.005, help="the stage's read batching pause (s)")
     a = ap.parse_args(argv)
+    if a.which == "serial":
+        from .serialbench import bench_serial
+
+        _print("bench serial", bench_serial(a.seconds, a.rate, a.frame, a.mode, a.poll))
+        return 0
     if a.which == "process":
         _print("bench process", bench_process(a.config, a.duration, a.block, a.repeats))
     else:

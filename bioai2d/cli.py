@@ -35,6 +35,11 @@ def _add_set(p: argparse.ArgumentParser) -> None:
 #: run) exposing ``HELP``, ``add_arguments(parser)`` and ``run(args) -> int``.
 #: A user mistake raises UserError there, like everywhere else.
 COMMANDS: dict[str, str] = {
+    "record": "bioai2d.record_cmd",
+    "convert": "bioai2d.convert_cmd",
+    "emulate-device": "bioai2d.emulate",
+    "simulate": "bioai2d.simulate_cmd",
+    "agent": "bioai2d.agent.command",
 }
 
 
@@ -76,12 +81,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 async def _serve(config: GraphConfig, overrides: list[str]) -> int:
     from .runtime import Runtime
+    from .service import ServiceHooks
 
     rt = Runtime(config)
     rt.build()
+    # systemd's notify protocol, watchdog, stats events and the metrics endpoint (bioai2d.service).
+    svc = ServiceHooks(rt)
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     signals = {"count": 0}
+    background: set[asyncio.Task] = set()  # the loop keeps only weak references to tasks
 
     def on_stop(signame: str) -> None:
         signals["count"] += 1
@@ -89,19 +98,31 @@ async def _serve(config: GraphConfig, overrides: list[str]) -> int:
             log.warning("second %s: forcing exit", signame)
             os._exit(130)
         log.info("%s: shutting down", signame)
+        svc.stopping()
         stop.set()
 
     async def reload_from_file(reason: str) -> None:
+        if stop.is_set():
+            return
+        svc.reloading(reason)
         try:
             new = load_config(config.path, overrides)
         except UserError as exc:
             rt.report("", "reload_failed", reason=reason, error=str(exc))
+            svc.reloaded(False, str(exc))
             return
-        await rt.reload(new)
+        ok = await rt.reload(new)
+        failed = next((s for s in reversed(rt.status_history) if s.kind == "reload_failed"), None)
+        svc.reloaded(ok, None if ok or failed is None else str(failed.detail.get("error", "")))
+
+    def on_hup() -> None:
+        task = asyncio.ensure_future(reload_from_file("SIGHUP"))
+        background.add(task)
+        task.add_done_callback(background.discard)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, on_stop, sig.name)
-    loop.add_signal_handler(signal.SIGHUP, lambda: asyncio.ensure_future(reload_from_file("SIGHUP")))
+    loop.add_signal_handler(signal.SIGHUP, on_hup)
 
     async def watch() -> None:
         path = Path(config.path)
@@ -120,14 +141,25 @@ async def _serve(config: GraphConfig, overrides: list[str]) -> int:
                 await reload_from_file("file changed")
 
     await rt.start()
+    try:
+        await svc.started()  # READY=1: every sink started, every stage's task running
+    except BaseException:
+        await rt.stop()
+        await svc.close()
+        raise
     watcher = asyncio.create_task(watch()) if config.runtime.watch else None
     done = asyncio.create_task(rt.wait())
     stopper = asyncio.create_task(stop.wait())
     await asyncio.wait([done, stopper], return_when=asyncio.FIRST_COMPLETED)
+    if not stop.is_set():
+        svc.stopping()  # the sources ran out (or a stage failed): stopping on our own
     if watcher:
         watcher.cancel()
     stopper.cancel()
+    if background:  # a reload in progress finishes first (bounded by its drain timeout)
+        await asyncio.wait(list(background), timeout=rt.config.runtime.drain_timeout + 1.0)
     await rt.stop()
+    await svc.close()
     if done.done() and not done.cancelled() and done.exception():
         raise done.exception()  # type: ignore[misc]
     done.cancel()

@@ -113,6 +113,13 @@ class NodeEntry(_Strict):
     inputs: dict[str, InputValue] = Field(default_factory=dict)
 
 
+class MetricsOptions(_Strict):
+    """The Prometheus endpoint (``runtime.metrics``; absent = off). Loopback unless said otherwise."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=9464, ge=0, le=65535)
+
+
 class RuntimeOptions(_Strict):
     #: Default capacity of every edge, in messages (blocks, spikes, ...).
     queue_capacity: int = Field(default=64, ge=1)
@@ -126,12 +133,19 @@ class RuntimeOptions(_Strict):
     backoff_max: float = Field(default=5.0, gt=0)
     #: Seconds the graph may take to drain at shutdown or before a hot-swap.
     drain_timeout: float = Field(default=5.0, gt=0)
+    #: Seconds between ``stats`` events on the ``status`` topic (``bioai2d run``); 0 = none.
+    stats_interval: float = Field(default=10.0, ge=0, allow_inf_nan=False)
+    #: Prometheus text-format endpoint at http://HOST:PORT/metrics; null (the default) = off.
+    metrics: MetricsOptions | None = None
 
 
 class ConfigFile(_Strict):
     version: Literal[1] = 1
     nodes: dict[str, NodeEntry]
     runtime: RuntimeOptions = Field(default_factory=RuntimeOptions)
+    #: The pad's sensor profile: a file relative to the config, or an inline
+    #: mapping (bioai2d.sensor.profile); absent = the packaged default.
+    sensor: str | dict[str, Any] | None = None
 
 
 # ---------------------------------------------------------------------------
@@ -180,6 +194,8 @@ class GraphConfig:
     edges: list[EdgeSpec]
     runtime: RuntimeOptions
     order: list[str] = field(default_factory=list)  # topological
+    #: The validated sensor profile (``sensor:``); None means the default. Stages see it as ``ctx.profile``.
+    profile: Any = None
 
     @property
     def config_dir(self) -> Path:
@@ -270,6 +286,12 @@ def _pyd_problems(
     return uniq
 
 
+#: Public names for the other loaders that report ``FILE:LINE`` problems the
+#: same way (sensor profiles, scenarios, scene context).
+pyd_problems = _pyd_problems
+YamlLines = _Lines
+
+
 def _parse_ref(ref: str) -> tuple[str, str] | None:
     if not isinstance(ref, str) or ref.count(".") != 1:
         return None
@@ -306,6 +328,16 @@ def load_config(path: str | Path, overrides: list[str] | None = None, text: str 
         doc = ConfigFile.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_pyd_problems(exc, (), file, lines, overridden)) from None
+
+    profile = None
+    if doc.sensor is not None:
+        # Imported here: the profile module reuses this module's YAML helpers.
+        from .sensor.profile import resolve_sensor
+
+        try:
+            profile = resolve_sensor(doc.sensor, file=file, lines=lines, base_dir=path.parent)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
 
     raw_nodes = data["nodes"]
     nodes: dict[str, NodeSpec] = {}
@@ -380,7 +412,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None, text: str 
         problems.append(Problem(file, lines.line(("nodes",)), "the graph has no source"))
     if problems:
         raise ConfigError(problems)
-    return GraphConfig(path=path, nodes=nodes, edges=edges, runtime=doc.runtime, order=order)
+    return GraphConfig(path=path, nodes=nodes, edges=edges, runtime=doc.runtime, order=order, profile=profile)
 
 
 def _toposort(names: list[str], edges: list[EdgeSpec]) -> tuple[list[str], list[str]]:
@@ -417,7 +449,7 @@ def describe_plugin(name: str) -> dict[str, Any]:
     return {
         "name": name,
         "kind": cls.kind,
-        "description": (cls.description or (cls.__doc__ or "").strip().splitlines()[0:1] or [""])[0],
+        "description": cls.description or next(iter((cls.__doc__ or "").strip().splitlines()), ""),
         "inputs": {p: t.__name__ for p, t in cls.inputs.items()},
         "outputs": {p: t.__name__ for p, t in cls.outputs.items()},
         "params": cls.Params.model_json_schema(),

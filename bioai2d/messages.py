@@ -182,6 +182,115 @@ class Emotion(Classified):
     topic: ClassVar[str] = "emotion"
 
 
+@dataclass(frozen=True, slots=True)
+class Mood(Message):
+    """The agent's reading of the owner's mood for one tactile cue, over the emotion topology.
+
+    ``index`` is the cue's (the classifier verdict's) sample, ``start`` the
+    episode's first; ``probs`` pairs sub-emotions (``bioai2d.agent.topology``)
+    with probabilities summing to 1, most probable first; ``label`` is the top
+    one and ``coarse`` its coarse emotion; ``valence``/``arousal`` are the
+    expectations over ``probs`` in [-1, 1]. ``backend`` answered (``rules``,
+    ``openai``, ...); ``cached``: from the agent's cache, no new request;
+    ``fallback``: why the configured backend did not answer ("" if it did).
+    ``latency`` is wall-clock seconds from the cue to this answer (metrics only).
+    """
+
+    topic: ClassVar[str] = "mood"
+    start: int = 0
+    label: str = ""
+    coarse: str = ""
+    probs: tuple[tuple[str, float], ...] = ()
+    valence: float = 0.0
+    arousal: float = 0.0
+    gesture: str = ""
+    emotion: str = ""
+    backend: str = ""
+    rationale: str = ""
+    cached: bool = False
+    fallback: str = ""
+    latency: float = 0.0
+
+    def payload(self) -> dict[str, Any]:
+        return {
+            "t_start": self.start / self.rate,
+            "label": self.label,
+            "coarse": self.coarse,
+            "probs": {k: _finite(v) for k, v in self.probs},
+            "valence": _finite(self.valence),
+            "arousal": _finite(self.arousal),
+            "gesture": self.gesture,
+            "emotion": self.emotion,
+            "backend": self.backend,
+            "rationale": self.rationale,
+            "cached": self.cached,
+            "fallback": self.fallback,
+            "latency": _finite(self.latency),
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class Action(Message):
+    """The robot dog's response to one cue: an id of the action vocabulary and its components.
+
+    ``id`` is ``motion.intensity.sound.approach`` (``bioai2d.agent.vocabulary``,
+    documented in docs/agent.md); ``utterance`` what the dog "says" (for a
+    speaker or a dashboard); ``mood`` the Mood label it answers.
+    """
+
+    topic: ClassVar[str] = "action"
+    start: int = 0
+    id: str = ""
+    motion: str = ""
+    intensity: str = ""
+    sound: str = ""
+    approach: str = ""
+    utterance: str = ""
+    mood: str = ""
+    backend: str = ""
+
+    def payload(self) -> dict[str, Any]:
+        return {
+            "t_start": self.start / self.rate,
+            "id": self.id,
+            "motion": self.motion,
+            "intensity": self.intensity,
+            "sound": self.sound,
+            "approach": self.approach,
+            "utterance": self.utterance,
+            "mood": self.mood,
+            "backend": self.backend,
+        }
+
+
 def encode_event(msg: Message, topic: str | None = None) -> str:
     """The one JSON encoding of an event (websocket frames and JSON lines alike)."""
     return json.dumps(msg.to_event(topic), separators=(",", ":"), allow_nan=False)
+
+
+@dataclass(frozen=True, slots=True)
+class Gap(Message):
+    """Samples known to be missing from a stream: ``missing`` samples from index ``at``.
+
+    ``index`` is where the stream resumes (``at + missing``; the block starting
+    there has ``gap_before == missing``): a gap is known only once the next
+    sample arrives. ``reason``: ``seq`` (sequence numbers skipped: corrupt or
+    lost frames), ``reconnect`` (the device was away), ``reset`` (the device's
+    counter jumped), ``overrun`` (the graph fell too far behind the device).
+    ``exact`` is False when the count was estimated from the wall clock.
+    """
+
+    topic: ClassVar[str] = "gap"
+    missing: int = 0
+    at: int = 0
+    reason: str = ""
+    exact: bool = True
+
+    def payload(self) -> dict[str, Any]:
+        return {
+            "at": self.at / self.rate,
+            "missing": self.missing,
+            "duration": self.missing / self.rate,
+            "reason": self.reason,
+            "exact": self.exact,
+        }

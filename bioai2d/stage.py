@@ -50,6 +50,8 @@ class StageContext:
     ``report(kind, **detail)`` publishes a ``status`` event for this node.
     ``demand_changed()`` (sinks) asks the runtime to recompute what must run.
     ``topics`` (sinks) are the topics wired into this sink, in config order.
+    ``profile`` is the pad's :class:`~bioai2d.sensor.profile.SensorProfile`
+    (the config's ``sensor:``; the packaged default when absent or None).
     """
 
     node: str
@@ -58,6 +60,14 @@ class StageContext:
     demand_changed: Callable[[], None] = _noop
     topics: list[str] = field(default_factory=list)
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("bioai2d"))
+    profile: Any = None
+
+    def __post_init__(self) -> None:
+        if self.profile is None:
+            # Imported here: the profile module imports the config module, which imports this one.
+            from .sensor.profile import default_profile
+
+            self.profile = default_profile()
 
     def resolve(self, path: str | Path) -> Path:
         """A path from the config, taken relative to the config file's folder."""
@@ -89,6 +99,14 @@ class Stage:
         """
         return None
 
+    def metrics(self) -> dict[str, float]:
+        """The stage's own counters and gauges (e.g. samples repaired), for ``stats`` and Prometheus.
+
+        Called from the event loop every stats interval and on each scrape: it
+        must be cheap and must not raise. Names are short snake_case words.
+        """
+        return {}
+
     # Hot-swap: a successor of the same plugin receives ``restore(old.state())``.
     def state(self) -> Any:
         return None
@@ -109,6 +127,33 @@ class Transform(Stage):
     def flush(self) -> Emitted:
         """End of stream: emit whatever is still held back (e.g. an open pulse)."""
         return ()
+
+
+class AsyncTransform(Transform):
+    """A transform with an asynchronous side, for work that waits on the network (the LLM agent).
+
+    ``process()`` stays synchronous and I/O-free: it decides, answers at once
+    where it can, and hands the rest to the stage's own bounded queue. ``run``
+    is a coroutine the runtime runs beside the node's input loop, for as long
+    as that loop runs; it does the I/O and publishes through ``emit(port,
+    msg)`` on the node's output ports (with back-pressure, like a source's).
+    So the signal path never waits on the network, and results need no later
+    input message to get out.
+
+    At end of stream the runtime calls ``flush()`` and then waits for ``run``
+    to return: the stage finishes its pending work, then returns. ``run`` is
+    cancelled on a hot-swap or at shutdown: ``state()`` must include the work
+    still pending, for the successor to redo it (a kept instance's ``run`` is
+    simply started again). If ``run`` raises, the stage is restarted like any
+    failing stage.
+
+    ``offload`` must stay False: ``process`` hands work to ``run`` through
+    objects of the event loop (an ``asyncio.Event``), which only the loop's
+    thread may touch.
+    """
+
+    async def run(self, emit: EmitFn) -> None:
+        return None
 
 
 class Source(Stage):

@@ -27,13 +27,30 @@ rejected as a whole (``"unknown"`` lists the offending names). An optional
 
 Events are text frames ``{"topic": ..., "t": ..., ...}`` exactly as
 :func:`bioai2d.messages.encode_event` produces them.
+
+Security (the pure parts; the sink applies them):
+
+* Authentication, when the sink has a token: either an HTTP header
+  ``Authorization: Bearer <token>`` on the opening handshake (machines:
+  :func:`bearer_token`), or, for browsers, which cannot set headers on a
+  websocket, a first message ``{"op": "auth", "token": "<token>"}`` within a
+  short deadline after the server's ``{"op": "auth_required", ...}``
+  (:func:`check_auth`). Tokens are compared in constant time.
+* Allowed origins (:func:`origin_allowed`): shell-style patterns matched
+  against a browser's ``Origin`` header.
+* A per-client token bucket on client messages (:class:`RateLimiter`).
+* Whether a bind address is loopback (:func:`is_loopback`): bound anywhere
+  else, the sink refuses to start without a token.
 """
 
 from __future__ import annotations
 
+import fnmatch
+import hmac
+import ipaddress
 import json
 import math
-from typing import Any, Iterable, NamedTuple
+from typing import Any, Iterable, NamedTuple, Sequence
 
 from . import PROTOCOL_VERSION
 
@@ -113,6 +130,8 @@ def handle_message(sub: Subscription, data: str | bytes) -> Outcome:
         )
     extra = _echo_id(req)
     op = req.get("op")
+    if op == AUTH_OP:  # a client that sends its token again (or without need): harmless
+        return _fail("already authenticated (or no authentication needed); nothing changed", extra=extra)
     if op not in OPS:
         if "op" not in req:
             msg = 'missing "op": expected one of ' + ", ".join(OPS)
@@ -232,3 +251,147 @@ def _json_type(v: Any) -> str:
     if isinstance(v, dict):
         return "an object"
     return type(v).__name__  # pragma: no cover - json.loads yields only the above
+
+
+# ------------------------------------------------------------ authentication
+
+AUTH_OP = "auth"
+
+
+def auth_required() -> dict[str, Any]:
+    """The greeting sent instead of ``hello`` to a client that must still authenticate."""
+    return {
+        "op": "auth_required",
+        "protocol": PROTOCOL_VERSION,
+        "hint": 'send {"op":"auth","token":"..."} as the first message, or connect with an '
+                "Authorization: Bearer header",
+    }
+
+
+def bearer_token(header: str | None) -> str | None:
+    """The token of an ``Authorization: Bearer <token>`` header value; None if absent or another scheme."""
+    if not header:
+        return None
+    scheme, _, rest = header.strip().partition(" ")
+    if scheme.lower() != "bearer":
+        return None
+    token = rest.strip()
+    return token or None
+
+
+def token_ok(given: Any, expected: str) -> bool:
+    """Constant-time comparison (timing does not reveal how much of a guess was right)."""
+    if not isinstance(given, str):
+        return False
+    return hmac.compare_digest(given.encode("utf-8", "surrogateescape"), expected.encode("utf-8", "surrogateescape"))
+
+
+class AuthResult(NamedTuple):
+    ok: bool
+    reason: str  # the close reason when not ok (short: a close reason is at most 123 bytes)
+
+
+def check_auth(data: str | bytes, expected: str) -> AuthResult:
+    """Judge a client's first message against the token. Never raises.
+
+    The reasons stay vague on purpose (no "wrong token" vs "malformed"
+    distinction beyond what a legitimate client author needs).
+    """
+    if not isinstance(data, str):
+        return AuthResult(False, "authentication required: send a JSON text frame")
+    try:
+        req = json.loads(data)
+    except (ValueError, RecursionError):
+        return AuthResult(False, "authentication required: first message must be an auth request")
+    if not isinstance(req, dict) or req.get("op") != AUTH_OP:
+        return AuthResult(False, "authentication required: first message must be an auth request")
+    if not token_ok(req.get("token"), expected):
+        return AuthResult(False, "authentication failed")
+    return AuthResult(True, "")
+
+
+def origin_allowed(origin: str | None, allowed: Sequence[str] | None) -> bool:
+    """Whether a handshake's ``Origin`` passes ``allowed`` (None: every origin).
+
+    A request without ``Origin`` does not come from a browser page (browsers
+    always send it on websocket handshakes), so the cross-site attack the
+    check defends against does not apply: it passes. Patterns are
+    shell-style (``https://*.example.org``, ``http://localhost:*``), compared
+    case-insensitively; ``null`` is what a ``file://`` page sends.
+    """
+    if allowed is None or origin is None:
+        return True
+    o = origin.strip().lower()
+    return any(fnmatch.fnmatchcase(o, pat.strip().lower()) for pat in allowed)
+
+
+def is_loopback(host: str | None) -> bool:
+    """Whether binding ``host`` keeps the server reachable from this machine only."""
+    if host is None:
+        return False
+    h = host.strip().strip("[]")
+    if h.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False  # "", "0.0.0.0"-like wildcards are addresses; a hostname may resolve anywhere
+
+
+# --------------------------------------------------------------- rate limit
+
+OK, WARN, DROP, CLOSE = "ok", "warn", "drop", "close"
+
+
+class RateLimiter:
+    """A token bucket over client messages: ``rate`` per second, bursts of ``burst``.
+
+    :meth:`take` says what to do with one message at time ``now`` (seconds,
+    any monotonic clock):
+
+    * ``ok``: handle it;
+    * ``warn``: the first message over the limit: not handled, the client
+      gets one error reply (:func:`rate_limited`);
+    * ``drop``: further messages over the limit: silently not handled (no
+      reply, so that a flood cannot make the server write);
+    * ``close``: the client went on for more than ``burst`` messages past the
+      limit without slowing down: close it (1008).
+
+    One message within the limit again resets the count: a client that
+    backs off after the warning is fine. ``rate <= 0`` disables the limit.
+    """
+
+    __slots__ = ("rate", "burst", "tokens", "last", "excess")
+
+    def __init__(self, rate: float, burst: int, now: float = 0.0):
+        self.rate = float(rate)
+        self.burst = max(int(burst), 1)
+        self.tokens = float(self.burst)
+        self.last = now
+        self.excess = 0
+
+    def take(self, now: float) -> str:
+        if self.rate <= 0:
+            return OK
+        if now > self.last:
+            self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+            self.last = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            self.excess = 0
+            return OK
+        self.excess += 1
+        if self.excess == 1:
+            return WARN
+        if self.excess > self.burst:
+            return CLOSE
+        return DROP
+
+
+def rate_limited(rate: float, burst: int) -> dict[str, Any]:
+    """The one error reply a client gets when it first exceeds the rate limit."""
+    return {
+        "op": "error",
+        "error": f"rate limit exceeded ({rate:g} messages/s, bursts of {burst}): this message and further "
+                 "ones until you slow down are ignored; keep going and the connection is closed (1008)",
+    }

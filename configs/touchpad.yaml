@@ -16,6 +16,9 @@ nodes:
   spikes:
     plugin: spike_detector
     inputs: {samples: filter.filtered}
+    # The pad's pulses are mV-sized (Supp. Table 2 through R_ex = 1 MOhm) on a
+    # front end with ~10 uV of noise: the noise-relative threshold decides, not a 1 mV floor.
+    params: {floor: 2.0e-5}
   locator:
     plugin: locator
     inputs: {spike: spikes.spike}

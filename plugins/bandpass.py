@@ -84,6 +84,11 @@ class Bandpass(Transform):
         out = SampleBlock(index=msg.index, rate=msg.rate, data=y, gap_before=msg.gap_before)
         return [("filtered", out)]
 
+    def metrics(self) -> dict[str, float]:
+        # Input values replaced because they were NaN, Inf or absurd (see bioai2d.dsp.bandpass).
+        f = self._filter
+        return {"repaired": f.state.repaired if f is not None and f.state is not None else 0}
+
     # ------------------------------------------------------------ hot-swap
     def state(self) -> Any:
         f = self._filter

@@ -8,6 +8,15 @@ the back-pressure, nothing grows without bound), and on ``stop()``.
 
 ``path: "-"`` writes to standard output. ``status: true`` also writes the
 runtime's ``status`` messages (topic ``status``).
+
+Faults. A file is never truncated by the sink's successor (a restart after
+an error, a hot-swap: the runtime hands it ``state()``, which names the file
+being written): it is appended to, so a full disk followed by a restart
+keeps what was written before. A
+failed write (disk full, I/O error) is cut back to the file's last whole
+line, so the file always reads as complete JSON lines, and the error fails
+the next ``consume`` (reported on ``status``; the sink is restarted with
+backoff and tries again).
 """
 
 from __future__ import annotations
@@ -17,7 +26,7 @@ import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import IO, ClassVar
+from typing import IO, Any, ClassVar
 
 from pydantic import Field
 
@@ -49,7 +58,7 @@ class JsonlSink(Sink):
         self.wants_status = bool(p.status)  # type: ignore[misc]
         self._topics: frozenset[str] | None = frozenset(p.topics) if p.topics is not None else None
         self._path: Path | None = None if p.path == "-" else ctx.resolve(p.path)
-        self._file: IO[str] | None = None
+        self._file: IO[str] | IO[bytes] | None = None
         self._buf: list[str] = []
         self._size = 0
         # One worker thread: writes (and the close) run one at a time, in order,
@@ -60,6 +69,19 @@ class JsonlSink(Sink):
         self._closed = False
         self._error: Exception | None = None
         self.lines = 0  # lines handed to the file so far (for tests/metrics)
+        self._continue = False  # a predecessor was writing this file: append to it
+        self._opened = False  # this instance opened its file (so a successor must not truncate it)
+
+    # A successor (restart after an error, hot-swap) continues the same file rather than replacing it.
+    def state(self) -> Any:
+        return {"path": str(self._path)} if self._path is not None and self._opened else None
+
+    def restore(self, state: Any) -> None:
+        if isinstance(state, dict) and self._path is not None and state.get("path") == str(self._path):
+            self._continue = True
+
+    def metrics(self) -> dict[str, float]:
+        return {"lines": self.lines}
 
     @property
     def path(self) -> Path | None:
@@ -96,8 +118,11 @@ class JsonlSink(Sink):
         else:
             try:
                 self._path.parent.mkdir(parents=True, exist_ok=True)
-                self._file = open(self._path, "a" if self.params.append else "w",
-                                  encoding="utf-8", newline="\n")
+                # Unbuffered binary: a failed write leaves nothing hidden in a
+                # buffer that a later flush or close would add after the cut.
+                keep = self.params.append or self._continue
+                self._file = open(self._path, "ab" if keep else "wb", buffering=0)
+                self._opened = True
             except OSError as exc:
                 raise UserError.at(self._path, 0, f"cannot open for writing: {exc.strerror or exc}") from None
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"bioai2d-{self.ctx.node}")
@@ -164,6 +189,21 @@ class JsonlSink(Sink):
         await asyncio.get_running_loop().run_in_executor(self._writer, self._write, self._file, text)
 
     @staticmethod
-    def _write(f: IO[str], text: str) -> None:
-        f.write(text)
-        f.flush()
+    def _write(f: IO[str] | IO[bytes], text: str) -> None:
+        if f is sys.stdout or not hasattr(f, "fileno") or "b" not in getattr(f, "mode", ""):
+            f.write(text)  # type: ignore[arg-type]
+            f.flush()
+            return
+        fd = f.fileno()
+        start = os.fstat(fd).st_size
+        view = memoryview(text.encode("utf-8"))
+        try:
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+        except OSError:
+            try:  # back to the last whole line: the file stays valid JSON lines
+                os.ftruncate(fd, start)
+            except OSError:
+                pass
+            raise

@@ -20,7 +20,7 @@ from pydantic import Field
 from bioai2d.dsp.ratio import OK, REASONS, RatioMap, locate_one
 from bioai2d.errors import InputError
 from bioai2d.messages import Message, Spike, Touch
-from bioai2d.sensor.film import DEFAULT_R_EX, DEFAULT_SHEET_RESISTANCE, get_film
+from bioai2d.sensor.film import DEFAULT_R_EX, DEFAULT_SHEET_RESISTANCE, film_for_profile, get_film
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
 
 
@@ -57,8 +57,13 @@ class Locator(Transform):
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
         p = self.params
-        # the film model is factorised once per parameter set and shared (cached)
-        film = get_film(p.width, p.height, (p.nodes, p.nodes), p.sheet_resistance, p.r_ex)
+        # The film model is factorised once per parameter set and shared (cached).
+        # Calibrated for the scene's sensor profile (its size, electrodes, film and
+        # its non-uniformity, R_ex) unless the film is given here explicitly.
+        if p.model_fields_set & {"width", "height", "sheet_resistance", "r_ex", "nodes"}:
+            film = get_film(p.width, p.height, (p.nodes, p.nodes), p.sheet_resistance, p.r_ex)
+        else:
+            film = film_for_profile(ctx.profile)
         self._map = RatioMap.from_film(film)
         self.counters: dict[str, int] = {r: 0 for r in REASONS}
         self.counters["off_pad"] = 0

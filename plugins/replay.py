@@ -17,8 +17,10 @@ Hot-swap: ``state()`` is the position of the next block not yet accepted by
 successor given ``restore(state)`` continues from exactly there.
 
 The file is read by the reader registered for its extension in
-:data:`READERS` (only ``.csv`` for now), in ``prepare()``, so a missing or
-malformed recording is reported before anything runs.
+:data:`bioai2d.recording.READERS` (``.csv`` interchange, ``.mcap`` native), in
+``prepare()``, so a missing or malformed recording is reported before anything
+runs. A damaged native recording plays up to the damage (the reader logs a
+warning naming the file and the byte where it stopped).
 """
 
 from __future__ import annotations
@@ -26,43 +28,17 @@ from __future__ import annotations
 import asyncio
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Protocol
+from typing import Any, ClassVar
 
 import numpy as np
 from pydantic import Field
 
-from bioai2d.csvio import read_csv
 from bioai2d.errors import ConfigError, InputError, Problem
+# The choice of reader by extension lives in the core, shared with the recorder,
+# ``process`` and ``convert``; re-exported here for existing callers.
+from bioai2d.recording import READERS, Recording, read_recording  # noqa: F401
 from bioai2d.messages import Message, SampleBlock
 from bioai2d.stage import EmitFn, Source, StageContext, StageParams
-
-
-class Recording(Protocol):
-    """What a reader returns: (n, 4) float64 volts at ``rate`` Hz, row 0 at ``t0`` s."""
-
-    path: Path
-    rate: float
-    t0: float
-    data: np.ndarray
-
-
-#: The one place a recording reader is chosen: lower-case file extension -> reader.
-#: The native recording format adds its reader here.
-READERS: dict[str, Callable[[Path], Recording]] = {
-    ".csv": read_csv,
-}
-
-
-def read_recording(path: str | Path) -> Recording:
-    """Read a recording with the reader for its extension (:class:`InputError` if none)."""
-    path = Path(path)
-    ext = path.suffix.lower()
-    reader = READERS.get(ext)
-    if reader is None:
-        supported = ", ".join(sorted(READERS))
-        what = f"'{path.suffix}'" if path.suffix else "no extension"
-        raise InputError.at(path, 0, f"unsupported recording format ({what}); supported: {supported}")
-    return reader(path)
 
 
 # A restarted or hot-swapped replay (built on the event loop) should not re-read
@@ -101,7 +77,7 @@ def _clock() -> float:
 
 
 class ReplaySource(Source):
-    description: ClassVar[str] = "Play a recording file (CSV) as sample blocks, in real time or faster"
+    description: ClassVar[str] = "Play a recording file (CSV or native .mcap) as sample blocks, in real time or faster"
     outputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock}
 
     #: If the schedule falls this far behind (seconds of wall time, e.g. the

@@ -18,22 +18,38 @@ through the same per-client FIFO as events, so every event a client receives
 after a ``subscribed`` reply matches the set in that reply; replies are never
 dropped, and a client that sends requests without reading its replies is
 simply not read from until it does (its own back-pressure, nobody else's).
+
+Security (docs/websocket.md, "Security"): loopback by default, and bound to
+anything else the sink refuses to start without a token; with a token every
+client authenticates, by an ``Authorization: Bearer`` header at the handshake
+or by an ``auth`` first message within ``auth_timeout``; optional allowed
+origins; each client's messages pass a token bucket (over the limit: one
+error reply, then a 1008 close if it keeps on); limits on message size,
+buffered frames and the write buffer are explicit params; optional TLS.
+Whatever a client does, it can only cost its own connection: the signal path
+(``consume``) never waits for any client.
 """
 
 from __future__ import annotations
 
 import asyncio
+import http
 import itertools
+import logging
 import os
+import socket
+import ssl
+import weakref
 from collections import deque
 from typing import Any, ClassVar
 
-from pydantic import Field
+from pydantic import Field, SecretStr, model_validator
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
 
 from bioai2d import wsproto
-from bioai2d.errors import UserError
+from bioai2d.errors import ConfigError, Problem, UserError
 from bioai2d.messages import Message, encode_event
 from bioai2d.stage import Sink, StageContext, StageParams
 
@@ -50,15 +66,17 @@ class _Client:
 
     __slots__ = (
         "id", "ws", "peer", "sub", "events", "control", "seq", "wake", "reply_room",
-        "writer", "closing", "kicked", "sent", "dropped", "lag_since",
+        "writer", "closing", "kicked", "sent", "dropped", "lag_since", "limiter", "ignored",
     )
 
-    def __init__(self, cid: int, ws: ServerConnection, available: frozenset[str], queue: int):
+    def __init__(self, cid: int, ws: ServerConnection, available: frozenset[str], queue: int,
+                 limiter: wsproto.RateLimiter | None = None):
         self.id = cid
         self.ws = ws
-        peer = ws.remote_address
-        self.peer = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) and len(peer) >= 2 else str(peer)
+        self.peer = _peer(ws)
         self.sub = wsproto.Subscription(available)
+        self.limiter = limiter or wsproto.RateLimiter(0, 1)
+        self.ignored = 0  # messages not handled because over the rate limit
         # Two FIFOs merged by sequence number: events may be dropped (oldest
         # first), replies never are; the writer sends whichever is older.
         self.events: deque[tuple[int, str]] = deque(maxlen=queue)
@@ -114,6 +132,11 @@ class _Client:
         }
 
 
+def _peer(ws: ServerConnection) -> str:
+    peer = ws.remote_address
+    return f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) and len(peer) >= 2 else str(peer)
+
+
 class WebsocketSink(Sink):
     """Serve events to websocket clients; each client chooses its topics at runtime."""
 
@@ -137,6 +160,47 @@ class WebsocketSink(Sink):
         close_timeout: float = Field(
             2.0, gt=0, description="seconds stop() gives each client to take its last frames and close"
         )
+        # --- security (docs/websocket.md, "Security")
+        token: SecretStr | None = Field(
+            None, description="shared secret clients must present; prefer token_env or token_file"
+        )
+        token_env: str | None = Field(None, min_length=1, description="environment variable holding the token")
+        token_file: str | None = Field(
+            None, min_length=1,
+            description="file holding the token (relative to the config; ${VAR}s expanded, "
+                        "e.g. ${CREDENTIALS_DIRECTORY}/ws.token)",
+        )
+        auth_timeout: float = Field(
+            5.0, gt=0, le=60, description="seconds a client without an Authorization header has to send its auth message"
+        )
+        allowed_origins: list[str] | None = Field(
+            None, description="browser Origins accepted (shell patterns, e.g. https://*.example.org); null = any"
+        )
+        max_queue: int = Field(16, ge=1, description="client frames buffered before the server stops reading that client")
+        write_limit: int = Field(
+            32768, ge=1024, description="bytes buffered towards a client before its writer waits (its queue then fills)"
+        )
+        send_buffer: int = Field(
+            65536, ge=0,
+            description="kernel send buffer per client (SO_SNDBUF), bytes; bounds what a client that never reads "
+                        "holds (autotuning lets it reach megabytes); 0 = the OS default",
+        )
+        rate_limit: float = Field(
+            20.0, ge=0, allow_inf_nan=False, description="client messages per second (token bucket); 0 = unlimited"
+        )
+        rate_burst: int = Field(40, ge=1, description="client messages allowed in a burst above rate_limit")
+        handshake_timeout: float = Field(10.0, gt=0, description="seconds a client has to complete the opening handshake")
+        certfile: str | None = Field(None, min_length=1, description="TLS certificate chain (PEM): serve wss://")
+        keyfile: str | None = Field(None, min_length=1, description="TLS private key (PEM), if not in certfile")
+
+        @model_validator(mode="after")
+        def _one_token_source(self) -> "WebsocketSink.Params":
+            given = [n for n in ("token", "token_env", "token_file") if getattr(self, n) is not None]
+            if len(given) > 1:
+                raise ValueError(f"give the token one way only, not {' and '.join(given)}")
+            if self.keyfile is not None and self.certfile is None:
+                raise ValueError("keyfile needs certfile")
+            return self
 
     params: "WebsocketSink.Params"
 
@@ -157,27 +221,109 @@ class WebsocketSink(Sink):
         self.kicked = 0
         self.refused = 0
         self.encode_errors = 0
+        self.auth_failures = 0  # bad/missing tokens, auth timeouts
+        self.origin_rejected = 0
+        self.rate_limited = 0  # messages ignored over the rate limit (all clients)
+        self.rate_kicked = 0  # clients closed for flooding
         self.address: tuple[str, int] | None = None
+        self.scheme = "ws"
+        self._token: str | None = None
+        self._ssl: ssl.SSLContext | None = None
+        self._authed: weakref.WeakSet[ServerConnection] = weakref.WeakSet()  # by header, at the handshake
+        self._pending: set[ServerConnection] = set()  # connected, not yet authenticated
+        self._last_report: dict[str, tuple[float, int]] = {}  # throttled reports: kind -> (time, suppressed)
 
     # ------------------------------------------------------------ lifecycle
 
     def prepare(self) -> None:
+        p = self.params
+        node = self.ctx.node
         if self._port_path is not None and not self._port_path.parent.is_dir():
             raise UserError(
-                f"{self.ctx.node}: port_file {self.params.port_file!r}: folder {self._port_path.parent} does not exist"
+                f"{node}: port_file {p.port_file!r}: folder {self._port_path.parent} does not exist"
             )
+        self._token = self._read_token()
+        if self._token is None and not wsproto.is_loopback(p.host):
+            raise UserError(
+                f"{node}: host {p.host!r} is not a loopback address, so clients must authenticate: "
+                "set token_env or token_file (or token) on this node, or bind 127.0.0.1"
+            )
+        if self._token is not None and len(self._token) < 16:
+            self.ctx.log.warning("%s: the websocket token is short (%d characters); use 16 or more random ones",
+                                 node, len(self._token))
+        self._ssl = self._tls_context()
+        self.scheme = "wss" if self._ssl is not None else "ws"
+        if self._token is not None and self._ssl is None and not wsproto.is_loopback(p.host):
+            self.ctx.log.warning("%s: serving on %s without TLS: tokens and events travel in clear text "
+                                 "(set certfile/keyfile, or keep the network trusted)", node, p.host)
+
+    def _read_token(self) -> str | None:
+        p = self.params
+        node = self.ctx.node
+        if p.token is not None:
+            token = p.token.get_secret_value().strip()
+            where = "token"
+        elif p.token_env is not None:
+            token = os.environ.get(p.token_env, "").strip()
+            where = f"token_env: environment variable {p.token_env}"
+            if not token:
+                raise UserError(f"{node}: {where} is not set or empty")
+        elif p.token_file is not None:
+            raw = os.path.expandvars(p.token_file)
+            if "$" in raw:
+                raise UserError(f"{node}: token_file {p.token_file!r}: a variable in it is not set")
+            path = self.ctx.resolve(raw)
+            try:
+                token = path.read_text(encoding="utf-8").strip()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise UserError.at(path, 0, f"{node}: cannot read the token file: {getattr(exc, 'strerror', None) or exc}") from None
+            where = f"token_file {path}"
+        else:
+            return None
+        if not token:
+            raise UserError(f"{node}: {where}: the token is empty")
+        if any(ch.isspace() for ch in token) or not token.isprintable():
+            raise UserError(f"{node}: {where}: the token must be one word of printable characters")
+        return token
+
+    def _tls_context(self) -> ssl.SSLContext | None:
+        p = self.params
+        if p.certfile is None:
+            return None
+        cert = self.ctx.resolve(os.path.expandvars(p.certfile))
+        key = self.ctx.resolve(os.path.expandvars(p.keyfile)) if p.keyfile else None
+        ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+        try:
+            ctx.load_cert_chain(cert, key)
+        except FileNotFoundError as exc:
+            raise ConfigError(Problem(str(exc.filename or cert), 0, f"{self.ctx.node}: no such TLS file")) from None
+        except (OSError, ssl.SSLError) as exc:
+            raise ConfigError(Problem(str(cert), 0, f"{self.ctx.node}: cannot load the TLS certificate/key: {exc}")) from None
+        return ctx
 
     async def start(self) -> None:
         p = self.params
         self._stopping = False
+        # websockets logs every connection at INFO: a port scanner would fill the
+        # journal. Our own status events report connections; keep its warnings.
+        wire = logging.getLogger(f"bioai2d.{self.ctx.node}.websockets")
+        if wire.level == logging.NOTSET:
+            wire.setLevel(logging.WARNING)
         try:
             self._server = await serve(
                 self._handle,
                 p.host,
                 p.port,
-                compression=None,
+                process_request=self._check_request,
+                compression=None,  # permessage-deflate off: small frames, and no zip bombs
                 max_size=p.max_message,
+                max_queue=p.max_queue,
+                write_limit=p.write_limit,
+                open_timeout=p.handshake_timeout,
                 close_timeout=p.close_timeout,
+                ssl=self._ssl,
+                logger=wire,
             )
         except OSError as exc:
             raise UserError(f"{self.ctx.node}: cannot listen on {p.host}:{p.port}: {exc.strerror or exc}") from exc
@@ -190,7 +336,8 @@ class WebsocketSink(Sink):
             os.replace(tmp, self._port_path)
         self._watchdog = asyncio.get_running_loop().create_task(self._watch_lag())
         self.ctx.report(
-            "listening", host=p.host, port=port, addresses=[f"{n[0]}:{n[1]}" for n in names]
+            "listening", host=p.host, port=port, addresses=[f"{n[0]}:{n[1]}" for n in names],
+            tls=self._ssl is not None, auth=self._token is not None,
         )
 
     async def stop(self) -> None:
@@ -205,6 +352,7 @@ class WebsocketSink(Sink):
         server.close(close_connections=False)  # stop accepting; we close the clients ourselves
         clients = list(self._clients.values())
         closing = [self._close_client(c, CLOSE_GOING_AWAY, "server shutting down", flush=True) for c in clients]
+        closing += [self._close_ws(ws, CLOSE_GOING_AWAY, "server shutting down") for ws in list(self._pending)]
         closing += list(self._closing_tasks)  # kicked clients still closing (bounded by close_timeout too)
         if closing:
             await asyncio.gather(*closing)
@@ -258,18 +406,99 @@ class WebsocketSink(Sink):
 
     # ------------------------------------------------------------- clients
 
+    def _check_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        """The opening handshake: origin, then the Authorization header if there is one."""
+        headers = request.headers
+        origins = headers.get_all("Origin")
+        if len(origins) > 1 or not wsproto.origin_allowed(origins[0] if origins else None, self.params.allowed_origins):
+            self.origin_rejected += 1
+            self._report_throttled("client_rejected", reason="origin not allowed", peer=_peer(connection),
+                                   origin=(origins[0] if origins else "")[:200])
+            return connection.respond(http.HTTPStatus.FORBIDDEN, "origin not allowed\n")
+        if self._token is None:
+            return None
+        auths = headers.get_all("Authorization")
+        if not auths:
+            return None  # a browser: it authenticates with its first message
+        token = wsproto.bearer_token(auths[0]) if len(auths) == 1 else None
+        if token is None or not wsproto.token_ok(token, self._token):
+            self.auth_failures += 1
+            self._report_throttled("auth_failed", reason="bad Authorization header", peer=_peer(connection))
+            resp = connection.respond(http.HTTPStatus.UNAUTHORIZED, "invalid credentials\n")
+            resp.headers["WWW-Authenticate"] = 'Bearer realm="bioai2d"'
+            return resp
+        self._authed.add(connection)
+        return None
+
+    async def _authenticate(self, ws: ServerConnection) -> bool:
+        """A client without the header: ``auth_required``, then its first message must be the token."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.params.auth_timeout
+        assert self._token is not None
+        try:
+            await asyncio.wait_for(ws.send(wsproto.encode(wsproto.auth_required())), self.params.auth_timeout)
+            data = await asyncio.wait_for(ws.recv(), max(deadline - loop.time(), 0.001))
+        except TimeoutError:
+            verdict = wsproto.AuthResult(False, "authentication timeout")
+        except ConnectionClosed:
+            return False
+        else:
+            verdict = wsproto.check_auth(data, self._token)
+            if verdict.ok:
+                return True
+        self.auth_failures += 1
+        self._report_throttled("auth_failed", reason=verdict.reason, peer=_peer(ws))
+        await self._close_ws(ws, CLOSE_POLICY_VIOLATION, verdict.reason)
+        return False
+
+    async def _close_ws(self, ws: ServerConnection, code: int, reason: str) -> None:
+        """Close a connection that has no client record yet, bounded by ``close_timeout``."""
+        try:
+            await asyncio.wait_for(ws.close(code, reason), self.params.close_timeout)
+        except Exception:  # TimeoutError, or anything: never let one connection fail the caller
+            ws.transport.abort()
+
+    def _report_throttled(self, kind: str, **detail: Any) -> None:
+        """Report ``kind`` at most once per 10 s (a flood of bad clients must not flood ``status``)."""
+        now = asyncio.get_running_loop().time()
+        last, suppressed = self._last_report.get(kind, (-1e9, 0))
+        if now - last < 10.0:
+            self._last_report[kind] = (last, suppressed + 1)
+            return
+        self._last_report[kind] = (now, 0)
+        self.ctx.report(kind, suppressed=suppressed, **detail)
+
     async def _handle(self, ws: ServerConnection) -> None:
         if self._stopping:
             await ws.close(CLOSE_GOING_AWAY, "server shutting down")
             return
-        if len(self._clients) >= self.params.max_clients:
+        if len(self._clients) + len(self._pending) >= self.params.max_clients:
             self.refused += 1
-            await ws.close(CLOSE_TRY_AGAIN_LATER, f"too many clients (max {self.params.max_clients})")
+            await self._close_ws(ws, CLOSE_TRY_AGAIN_LATER, f"too many clients (max {self.params.max_clients})")
             return
+        if self._token is not None and ws not in self._authed:
+            self._pending.add(ws)
+            try:
+                if not await self._authenticate(ws):
+                    return
+            finally:
+                self._pending.discard(ws)
+            if self._stopping:
+                await self._close_ws(ws, CLOSE_GOING_AWAY, "server shutting down")
+                return
         # The topics are read at each connection (not frozen at __init__), so a
         # runtime that rewires this sink in place is followed by new clients.
         available = frozenset(self.ctx.topics) | {wsproto.STATUS_TOPIC}
-        c = _Client(next(self._ids), ws, available, self.params.client_queue)
+        p = self.params
+        if p.send_buffer:
+            sock = ws.transport.get_extra_info("socket")
+            if sock is not None:
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, p.send_buffer)
+                except OSError:  # pragma: no cover - not a TCP socket
+                    pass
+        limiter = wsproto.RateLimiter(p.rate_limit, p.rate_burst, asyncio.get_running_loop().time())
+        c = _Client(next(self._ids), ws, available, p.client_queue, limiter)
         self._clients[c.id] = c
         self.connections += 1
         c.push_reply(wsproto.encode(wsproto.hello(available)))
@@ -279,8 +508,19 @@ class WebsocketSink(Sink):
         try:
             # Keep reading until the connection is closed, even while we close
             # it: returning early would make websockets close it with 1000.
+            loop = asyncio.get_running_loop()
             async for data in ws:
                 if c.closing:
+                    continue
+                verdict = c.limiter.take(loop.time())
+                if verdict != wsproto.OK:
+                    c.ignored += 1
+                    self.rate_limited += 1
+                    if verdict == wsproto.WARN:
+                        c.push_reply(wsproto.encode(wsproto.rate_limited(p.rate_limit, p.rate_burst)))
+                    elif verdict == wsproto.CLOSE:
+                        self._kick(c, loop.time(), reason="rate limit",
+                                   close_reason="too many messages: rate limit exceeded")
                     continue
                 outcome = wsproto.handle_message(c.sub, data)
                 for reply in outcome.replies:
@@ -352,19 +592,22 @@ class WebsocketSink(Sink):
                 index.setdefault(t, []).append(c)
         self._index = {t: tuple(cs) for t, cs in index.items()}
 
-    def _kick(self, c: _Client, now: float) -> None:
-        """Disconnect a client that could not keep up (1008), and report it."""
+    def _kick(self, c: _Client, now: float, reason: str = "too slow",
+              close_reason: str = "client too slow: send queue overflowing") -> None:
+        """Disconnect a client that could not keep up or would not slow down (1008), and report it."""
         if c.kicked or c.id not in self._clients:
             return
         c.kicked = True
         self.kicked += 1
+        if reason == "rate limit":
+            self.rate_kicked += 1
         lag = now - (c.lag_since if c.lag_since is not None else now)
         # Forget it at once, so that no more work is spent on it and demand follows.
         self._clients.pop(c.id, None)
         self._reindex()
         self.ctx.demand_changed()
         task = asyncio.get_running_loop().create_task(
-            self._close_client(c, CLOSE_POLICY_VIOLATION, "client too slow: send queue overflowing", flush=False)
+            self._close_client(c, CLOSE_POLICY_VIOLATION, close_reason, flush=False)
         )
         self._closing_tasks.add(task)  # the loop only keeps weak references to tasks
         task.add_done_callback(self._closing_tasks.discard)
@@ -372,7 +615,7 @@ class WebsocketSink(Sink):
             "client_kicked",
             client=c.id,
             peer=c.peer,
-            reason="too slow",
+            reason=reason,
             lag=round(lag, 3),
             dropped=c.dropped,
             sent=c.sent,
@@ -430,8 +673,18 @@ class WebsocketSink(Sink):
             "kicked": self.kicked,
             "refused": self.refused,
             "encode_errors": self.encode_errors,
+            "auth_failures": self.auth_failures,
+            "origin_rejected": self.origin_rejected,
+            "rate_limited": self.rate_limited,
+            "rate_kicked": self.rate_kicked,
             "per_client": [c.info() for c in self._clients.values()],
         }
+
+    def metrics(self) -> dict[str, float]:
+        s = self.stats()
+        s.pop("per_client")
+        s["pending_auth"] = len(self._pending)
+        return s
 
     @property
     def clients(self) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -197,3 +198,45 @@ def test_bad_params_are_refused(field: str, value: object) -> None:
 def test_unknown_param() -> None:
     with pytest.raises(ValidationError, match="flush_every"):
         JsonlSink.Params(path="e.jsonl", flush_every=3)
+
+
+async def test_a_successor_appends_to_the_file_instead_of_replacing_it(tmp_path: Path) -> None:
+    # A restart after an error (or a hot-swap) hands the successor state(): it must keep what was written.
+    path = tmp_path / "events.jsonl"
+    first = make(tmp_path)
+    await first.start()
+    await first.consume("events", "touch", TOUCH)
+    await first.stop()
+    second = make(tmp_path)
+    second.restore(first.state())
+    await second.start()
+    await second.consume("events", "touch", TOUCH)
+    await second.stop()
+    assert len(read_lines(path)) == 2
+    third = make(tmp_path)  # a fresh start (no predecessor) replaces, as before
+    await third.start()
+    await third.stop()
+    assert read_lines(path) == []
+
+
+async def test_a_failed_write_is_cut_back_to_the_last_whole_line(tmp_path: Path, monkeypatch) -> None:
+    import errno
+
+    path = tmp_path / "events.jsonl"
+    sink = make(tmp_path, flush_interval=0)
+    await sink.start()
+    await sink.consume("events", "touch", TOUCH)
+    real_write = os.write
+
+    def half_then_full(fd, data):  # the disk takes 10 bytes, then is full
+        if fd == sink._file.fileno():
+            monkeypatch.setattr(os, "write", lambda fd, data: (_ for _ in ()).throw(OSError(errno.ENOSPC, "full")))
+            return real_write(fd, bytes(data[:10]))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", half_then_full)
+    with pytest.raises(OSError):
+        await sink.consume("events", "touch", TOUCH)
+    monkeypatch.setattr(os, "write", real_write)
+    assert path.read_text().endswith("\n") and len(read_lines(path)) == 1  # no cut line left behind
+    await sink.stop()

@@ -449,13 +449,13 @@ def test_unsupported_extension(tmp_path: Path, name: str) -> None:
         make(tmp_path, path=name).prepare()
     msg = str(err.value)
     assert msg.startswith(str(tmp_path / name) + ": unsupported recording format")
-    assert "supported: .csv" in msg
+    assert "supported: .csv, .mcap" in msg
 
 
 def test_reader_is_chosen_by_extension(tmp_path: Path) -> None:
     data = recording(tmp_path, name="REC.CSV")
     assert np.array_equal(read_recording(tmp_path / "REC.CSV").data, data)
-    assert set(READERS) == {".csv"}
+    assert set(READERS) == {".csv", ".mcap"}
 
 
 def test_unchanged_file_is_not_read_again(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -145,7 +145,8 @@ async def test_listens_on_loopback_by_default_and_reports_it(make_sink):
     h = await make_sink()  # only port=0 given
     assert [s.getsockname()[0] for s in h.sink._server.sockets] == ["127.0.0.1"]
     listening = [d for k, d in h.reports if k == "listening"]
-    assert listening == [{"host": "127.0.0.1", "port": h.port, "addresses": [f"127.0.0.1:{h.port}"]}]
+    assert listening == [{"host": "127.0.0.1", "port": h.port, "addresses": [f"127.0.0.1:{h.port}"],
+                          "tls": False, "auth": False}]
     assert h.port != 0
 
 

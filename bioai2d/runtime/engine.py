@@ -24,7 +24,8 @@ from typing import Any, AsyncIterator, Callable
 from ..config import EdgeSpec, GraphConfig, NodeSpec
 from ..errors import Bioai2dError, UserError
 from ..messages import Message, SampleBlock, Status
-from ..stage import Sink, Source, Stage, StageContext, Transform
+from ..metrics import Histogram
+from ..stage import AsyncTransform, Sink, Source, Stage, StageContext, Transform
 from .demand import compute_demand
 from .queues import EOS, Edge, Inbox
 
@@ -50,11 +51,16 @@ class Node:
     in_edges: list[Edge] = field(default_factory=list)
     out: dict[str, list[Edge]] = field(default_factory=dict)
     task: asyncio.Task | None = None
+    # An AsyncTransform's ``run`` task, alive while the node's task is.
+    side: asyncio.Task | None = None
     active: bool = True
     demand: set[str] | None = None
     failures: int = 0
     finished: bool = False
     stats: NodeStats = field(default_factory=NodeStats)
+    # Per-call duration and inbox wait (bioai2d.metrics): for the stats event and Prometheus.
+    latency: Histogram = field(default_factory=Histogram)
+    wait: Histogram = field(default_factory=Histogram)
 
     @property
     def kind(self) -> str:
@@ -95,6 +101,7 @@ class Runtime:
             demand_changed=self._demand_changed,
             topics=_wired_topics(config, spec.name),
             log=logging.getLogger(f"bioai2d.{spec.name}"),
+            profile=config.profile,  # None: the packaged default
         )
         stage = spec.cls(spec.params, ctx)
         stage.prepare()
@@ -130,6 +137,8 @@ class Runtime:
         msg = Status(self.clock_index, self.clock_rate, node=node, kind=kind, detail=detail, wall=time.time())
         self.status_history.append(msg)
         level = logging.WARNING if kind in ("error", "reload_failed") else logging.INFO
+        if kind == "stats":  # periodic: on the status topic and in the metrics, not every 10 s in the journal
+            level = logging.DEBUG
         log.log(level, "%s %s %s", node or "runtime", kind, detail)
         for n in self.nodes.values():
             if isinstance(n.stage, Sink) and n.stage.wants_status:
@@ -239,8 +248,11 @@ class Runtime:
             if isinstance(old, Sink):
                 await _quietly(old.stop())
             fresh = self._make_stage(node.spec)
-            if isinstance(old, Source):
-                fresh.restore(old.state())  # a source resumes where it was (e.g. replay position)
+            if isinstance(old, (Source, Sink)):
+                # A source resumes where it was (e.g. replay position); a sink
+                # keeps its place (e.g. the file it appends to). A transform
+                # starts afresh: its state may be what made it fail.
+                fresh.restore(old.state())
             if isinstance(fresh, Sink):
                 await fresh.start()
         except Exception as exc2:
@@ -249,6 +261,8 @@ class Runtime:
         node.stage = fresh
         node.stats.restarts += 1
         self.report(node.name, "restart", restarts=node.stats.restarts)
+        if isinstance(fresh, AsyncTransform) and node.side is not None:
+            self._start_side(node)  # the failed instance's side goes with it
         if isinstance(fresh, Sink):
             self._demand_changed()
 
@@ -270,9 +284,11 @@ class Runtime:
         except Exception as exc:
             await self._recover(node, exc)
             return []
+        dt = time.perf_counter() - t0
         if count:
             node.stats.calls += 1
-        node.stats.busy_s += time.perf_counter() - t0
+            node.latency.observe(dt)
+        node.stats.busy_s += dt
         node.failures = 0
         return out
 
@@ -291,24 +307,59 @@ class Runtime:
                 if msg is EOS:
                     pending.discard(id(edge))
                 else:
+                    node.wait.observe(node.inbox.last_wait)
                     yield edge, msg
             finally:
                 self._settle()
 
     async def _transform_loop(self, node: Node) -> None:
-        async for edge, msg in self._messages(node):
-            if not node.active:
-                node.stats.skipped += 1
-                continue
+        if isinstance(node.stage, AsyncTransform):
+            self._start_side(node)
+        try:
+            async for edge, msg in self._messages(node):
+                if not node.active:
+                    node.stats.skipped += 1
+                    continue
+                stage = node.stage
+                assert isinstance(stage, Transform)
+                for port, m in await self._call(node, stage.process, edge.dst_port, msg):
+                    await self._emit(node, port, m)
             stage = node.stage
             assert isinstance(stage, Transform)
-            for port, m in await self._call(node, stage.process, edge.dst_port, msg):
+            for port, m in await self._call(node, stage.flush, count=False):
                 await self._emit(node, port, m)
-        stage = node.stage
-        assert isinstance(stage, Transform)
-        for port, m in await self._call(node, stage.flush, count=False):
-            await self._emit(node, port, m)
+            if node.side is not None:
+                # After flush() the side finishes its pending work and returns;
+                # its last emits must precede the end-of-stream marker.
+                await asyncio.wait([node.side])
+        finally:
+            await self._stop_side(node)
         self._send_eos(node)
+
+    def _start_side(self, node: Node) -> None:
+        """Run the node's AsyncTransform ``run(emit)``, replacing a previous side task."""
+        old = node.side
+        if old is not None and old is not asyncio.current_task() and not old.done():
+            old.cancel()
+        stage = node.stage
+        assert isinstance(stage, AsyncTransform)
+        emit = lambda port, msg, _n=node: self._emit(_n, port, msg)  # noqa: E731
+        node.side = asyncio.create_task(self._side_loop(node, stage, emit), name=f"bioai2d:{node.name}:run")
+
+    async def _side_loop(self, node: Node, stage: AsyncTransform, emit: Callable[..., Any]) -> None:
+        try:
+            await stage.run(emit)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            if node.stage is stage:  # else the instance was already replaced
+                await self._recover(node, exc)  # restarts the side on the fresh instance
+
+    async def _stop_side(self, node: Node) -> None:
+        side, node.side = node.side, None
+        if side is not None and not side.done():
+            side.cancel()
+            await _quietly(side)
 
     async def _sink_loop(self, node: Node) -> None:
         async for edge, msg in self._messages(node):
@@ -439,11 +490,16 @@ class Runtime:
     async def _swap(self, new: GraphConfig) -> bool:
         keep, changed, added = [], [], []
         fresh: dict[str, Stage] = {}
+        # A new sensor profile changes what every source and transform derived
+        # from it (the simulator's physics, the locator's film): rebuild those.
+        # Sinks only do I/O: they keep running (clients stay connected) and
+        # find the new profile on their ctx.
+        reprofile = new.profile != self.config.profile
         try:
             for name in new.order:
                 spec = new.nodes[name]
                 old = self.nodes.get(name)
-                if old is not None and old.spec.same_as(spec):
+                if old is not None and old.spec.same_as(spec) and not (reprofile and old.kind != "sink"):
                     keep.append(name)
                     continue
                 stage = self._make_stage(spec, new)
@@ -484,6 +540,8 @@ class Runtime:
                 node.spec = new.nodes[name]
                 # A kept sink may have been rewired: it reads its topics from ctx.
                 node.stage.ctx.topics[:] = _wired_topics(new, name)
+                if reprofile:
+                    node.stage.ctx.profile = _make_ctx_profile(new)
             else:
                 node = Node(name, new.nodes[name], fresh[name])
             self.nodes[name] = node
@@ -502,6 +560,13 @@ class Runtime:
         self._recompute_demand()
         self.report("", "reload", changed=changed, added=added, removed=removed)
         return True
+
+
+def _make_ctx_profile(config: GraphConfig) -> Any:
+    """The profile a stage of ``config`` sees: its ``sensor:``, else the packaged default."""
+    from ..sensor.profile import default_profile
+
+    return config.profile if config.profile is not None else default_profile()
 
 
 def _wired_topics(config: GraphConfig, node: str) -> list[str]:

@@ -65,4 +65,5 @@ def for_processing(
     order = [n for n in config.order if n not in sink_names] + [OUT_NODE]
     # Everything published must be computed in a batch run: no client decides.
     runtime = config.runtime.model_copy(update={"watch": False})
-    return GraphConfig(path=config.path, nodes=nodes, edges=kept_edges, runtime=runtime, order=order)
+    return GraphConfig(path=config.path, nodes=nodes, edges=kept_edges, runtime=runtime, order=order,
+                       profile=config.profile)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
+from time import perf_counter
 from typing import Any, Callable
 
 LOSSLESS = "lossless"
@@ -35,13 +36,18 @@ EOS = EndOfStream()
 
 
 class Inbox:
-    """A node's input FIFO of ``(edge, message)`` pairs."""
+    """A node's input FIFO of ``(edge, message, enqueued_at)`` triples.
 
-    __slots__ = ("items", "_nonempty")
+    ``last_wait`` is how long the message the last ``get()`` returned waited
+    in the inbox (seconds; the per-stage queue-wait latency in the metrics).
+    """
+
+    __slots__ = ("items", "_nonempty", "last_wait")
 
     def __init__(self) -> None:
-        self.items: deque[tuple["Edge", Any]] = deque()
+        self.items: deque[tuple["Edge", Any, float]] = deque()
         self._nonempty = asyncio.Event()
+        self.last_wait = 0.0
 
     def __len__(self) -> int:
         return len(self.items)
@@ -50,19 +56,20 @@ class Inbox:
         while not self.items:
             self._nonempty.clear()
             await self._nonempty.wait()
-        edge, item = self.items.popleft()
+        edge, item, t_in = self.items.popleft()
+        self.last_wait = perf_counter() - t_in
         edge.queued -= 1
         if edge._space is not None and edge.queued < edge.capacity:
             edge._space.set()
         return edge, item
 
     def _push(self, edge: "Edge", item: Any) -> None:
-        self.items.append((edge, item))
+        self.items.append((edge, item, perf_counter()))
         edge.queued += 1
         self._nonempty.set()
 
     def _drop_oldest_of(self, edge: "Edge") -> Any:
-        for i, (e, item) in enumerate(self.items):
+        for i, (e, item, _) in enumerate(self.items):
             if e is edge:
                 del self.items[i]
                 edge.queued -= 1

@@ -34,7 +34,18 @@ four solves (one per electrode) give the split for *every* injection node at
 once. ``L`` is factorised once with SuperLU.
 
 Frame (DESIGN.md): origin at E3; E1 (W, H), E2 (W, 0), E3 (0, 0), E4 (0, H);
-channel k (0-based) is electrode E(k+1).
+channel k (0-based) is electrode E(k+1). Other electrode positions (a sensor
+profile's ``electrodes``) are snapped to the nearest node.
+
+Non-uniform film. A drop-cast film is thicker at its rim (the coffee-ring
+effect) and uneven inside (Marangoni flow), Supp. Fig. 15a. The sheet
+conductance is proportional to the local thickness, so ``thickness`` (a
+``(nx, ny)`` map of thickness relative to the nominal one, at the nodes)
+scales each link's conductance by the harmonic mean of its two end nodes'
+thickness (the series resistance of a strip whose thickness changes between
+them, to first order). :func:`thickness_map` builds that map from a profile's
+``film.nonuniformity``; :func:`film_for_profile` builds (once) the film of a
+profile.
 """
 
 from __future__ import annotations
@@ -102,6 +113,9 @@ class Film:
         nodes: tuple[int, int] | int = (101, 101),
         sheet_resistance: float = DEFAULT_SHEET_RESISTANCE,
         r_ex: float = DEFAULT_R_EX,
+        *,
+        electrodes: np.ndarray | None = None,
+        thickness: np.ndarray | None = None,
     ):
         self.width = _positive("width", width)
         self.height = _positive("height", height)
@@ -119,13 +133,28 @@ class Film:
         self.spec = FilmSpec(self.width, self.height, self.nodes, self.sheet_resistance, self.r_ex)
         self.dx = self.width / (nx - 1)
         self.dy = self.height / (ny - 1)
-        self.electrodes = np.array(
-            [(ux * self.width, uy * self.height) for ux, uy in ELECTRODES_UNIT], dtype=float
-        )
+        if electrodes is None:
+            electrodes = [(ux * self.width, uy * self.height) for ux, uy in ELECTRODES_UNIT]
+        el = np.asarray(electrodes, dtype=float)
+        if el.shape != (4, 2) or not np.all(np.isfinite(el)):
+            raise ConfigError(f"film: electrodes must be four finite (x, y) points, got {electrodes!r}")
+        if np.any((el < 0) | (el > (self.width, self.height))):
+            raise ConfigError(f"film: electrodes must lie on the {self.width:g} x {self.height:g} mm pad")
+        ex = np.rint(el[:, 0] / self.dx).astype(int)
+        ey = np.rint(el[:, 1] / self.dy).astype(int)
+        # the nodes they are tied to (an electrode is one node; the spacing is its size)
+        self._corner_nodes = np.array([self._node(i, j) for i, j in zip(ex, ey)])
+        if len(set(self._corner_nodes.tolist())) != 4:
+            raise ConfigError("film: two electrodes fall on the same film node")
+        self.electrodes = np.column_stack([ex * self.dx, ey * self.dy])
         self.electrodes.setflags(write=False)
-        self._corner_nodes = np.array(
-            [self._node(round(ux * (nx - 1)), round(uy * (ny - 1))) for ux, uy in ELECTRODES_UNIT]
-        )
+        if thickness is not None:
+            t = np.asarray(thickness, dtype=float)
+            if t.shape != (nx, ny) or not np.all(np.isfinite(t)) or np.any(t <= 0):
+                raise ConfigError(f"film: thickness must be a positive finite ({nx}, {ny}) map")
+            thickness = np.ascontiguousarray(t)
+            thickness.setflags(write=False)
+        self.thickness = thickness  # relative to nominal, [ix, iy]; None = uniform
         self._lu = spla.splu(self._assemble().tocsc())
         # We factorise L' = R_s * L (see _assemble), so L^{-1} e = R_s L'^{-1} e
         # and, by reciprocity, I_k(j) = R_s (L'^{-1} e_ck)_j / R_ex.
@@ -159,6 +188,10 @@ class Film:
         wy = np.full((ny - 1, nx), gy)
         wy[:, 0] *= 0.5
         wy[:, -1] *= 0.5
+        if self.thickness is not None:
+            t = self.thickness.T  # (ny, nx), like idx
+            wx *= 2 * t[:, :-1] * t[:, 1:] / (t[:, :-1] + t[:, 1:])
+            wy *= 2 * t[:-1, :] * t[1:, :] / (t[:-1, :] + t[1:, :])
         a = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
         b = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
         w = np.concatenate([wx.ravel(), wy.ravel()])
@@ -280,3 +313,71 @@ def get_film(
             f"film: invalid parameters {(width, height, nodes, sheet_resistance, r_ex)!r}"
         ) from None
     return _cached(key)
+
+
+# ------------------------------------------------------------------ profiles
+
+
+def thickness_map(nonuniformity, width: float, height: float, nodes: tuple[int, int]) -> np.ndarray | None:
+    """The ``(nx, ny)`` relative thickness at the film nodes for a profile's
+    ``film.nonuniformity`` (:class:`bioai2d.sensor.profile.Nonuniformity`); None if uniform.
+
+    ``edge``: ``1 + (edge_thickness - 1) exp(-d / edge_width)`` with ``d`` the
+    distance to the nearest edge (the coffee ring), times ``exp(marangoni g)``
+    where ``g`` is white noise smoothed by a Gaussian of ``correlation`` mm and
+    scaled to unit variance (seeded: a given pad). ``grid``: the measured map,
+    bilinear between its points (row k at y = k H / (rows - 1)).
+    """
+    if nonuniformity is None:
+        return None
+    nx, ny = nodes
+    x = np.linspace(0.0, width, nx)[:, None]
+    y = np.linspace(0.0, height, ny)[None, :]
+    nu = nonuniformity
+    if nu.model == "grid":
+        from scipy.interpolate import RegularGridInterpolator
+
+        g = np.asarray(nu.values, dtype=float)  # rows along y
+        gy = np.linspace(0.0, height, g.shape[0])
+        gx = np.linspace(0.0, width, g.shape[1])
+        f = RegularGridInterpolator((gx, gy), g.T)
+        xx, yy = np.broadcast_arrays(x, y)
+        return f(np.column_stack([xx.ravel(), yy.ravel()])).reshape(nx, ny)
+    from scipy.ndimage import gaussian_filter
+
+    d = np.minimum(np.minimum(x, width - x), np.minimum(y, height - y))
+    t = 1.0 + (nu.edge_thickness - 1.0) * np.exp(-d / nu.edge_width)
+    if nu.marangoni > 0:
+        rng = np.random.default_rng([int(nu.seed), 0xF11A])
+        g = gaussian_filter(rng.standard_normal((nx, ny)),
+                            (nu.correlation / (width / (nx - 1)), nu.correlation / (height / (ny - 1))),
+                            mode="reflect")
+        g = (g - g.mean()) / (g.std() or 1.0)
+        t = t * np.exp(nu.marangoni * g)
+    return t
+
+
+_PROFILE_FILMS: "dict[str, Film]" = {}
+
+
+def film_for_profile(profile) -> Film:
+    """The film of a :class:`~bioai2d.sensor.profile.SensorProfile` (built once per process).
+
+    Keyed by everything the film depends on (pad, electrodes, film, R_ex), so
+    profiles that differ elsewhere (hairs, ADC rate) share one factorisation.
+    """
+    import json
+
+    key = json.dumps([profile.pad.model_dump(mode="json"), profile.electrode_positions().tolist(),
+                      profile.film.model_dump(mode="json"), profile.adc.r_ex], sort_keys=True)
+    film = _PROFILE_FILMS.get(key)
+    if film is None:
+        n = profile.film.nodes
+        W, H = profile.pad.width, profile.pad.height
+        film = Film(W, H, (n, n), profile.film.sheet_resistance, profile.adc.r_ex,
+                    electrodes=profile.electrode_positions(),
+                    thickness=thickness_map(profile.film.nonuniformity, W, H, (n, n)))
+        if len(_PROFILE_FILMS) >= 8:  # a few pads per process at most
+            _PROFILE_FILMS.pop(next(iter(_PROFILE_FILMS)))
+        _PROFILE_FILMS[key] = film
+    return film
