@@ -131,51 +131,59 @@ def bench_process(
     repeats: int = 3,
     seed: int = 0,
 ) -> dict[str, Any]:
+    """``bioai2d process`` on a generated recording, as a user runs it (a subprocess,
+    start-up and file reading included) for each recording format, and the graph
+    alone (in-process, the file already parsed); the floor is one sosfilt call."""
+    import subprocess
+    import sys
+
     from scipy.signal import sosfilt
 
     from .config import load_config
-    from .csvio import read_csv
     from .dsp.bandpass import design_bandpass
+    from .recording import write_recording
     from .runtime import Runtime, for_processing
     from .sensor.demo_recording import generate
 
     out: dict[str, Any] = {"config": str(config), "duration_s": duration, "block_s": block}
     with tempfile.TemporaryDirectory() as tmp:
-        rec_path = Path(tmp) / "bench.csv"
-        t0 = time.perf_counter()
         rec = generate(duration=duration, seed=seed)
-        rec.write(rec_path)
-        out["generate_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        data = read_csv(rec_path).data
-        out["csv_read_s"] = time.perf_counter() - t0
-        cfg = for_processing(load_config(config), rec_path, Path(tmp) / "events.jsonl", block=block)
-        # The first run reads the CSV (as `bioai2d process` does); the replay
-        # caches the parsed file, so the later runs time the graph alone.
+        paths = {"csv": rec.write(Path(tmp) / "bench.csv")[0], "mcap": Path(tmp) / "bench.mcap"}
+        write_recording(paths["mcap"], rec.samples, rec.rate)
+        events_path = Path(tmp) / "events.jsonl"
+        for fmt, path in paths.items():
+            cmd = [sys.executable, "-m", "bioai2d.cli", "--log-level", "WARNING", "process", str(config),
+                   "--input", str(path), "--out", str(events_path), "--block", str(block)]
+            best = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                subprocess.run(cmd, check=True)
+                best = min(best, time.perf_counter() - t0)
+            out[f"cli_{fmt}_s"] = best
+            out[f"cli_{fmt}_x_realtime"] = duration / best
+        out["events"] = sum(1 for _ in open(events_path))
+        # In-process: the replay caches the parsed file, so after one warm-up run
+        # this times the graph alone.
+        cfg = for_processing(load_config(config), paths["mcap"], events_path, block=block)
         times = []
-        events = 0
-        for _ in range(max(repeats, 2)):
+        for _ in range(repeats + 1):
             rt = Runtime(cfg)
             t0 = time.perf_counter()
             rt.build()
             asyncio.run(rt.run())
             times.append(time.perf_counter() - t0)
-            events = sum(1 for _ in open(Path(tmp) / "events.jsonl"))
         best = min(times[1:])
-        out["events"] = events
-        out["process_with_csv_read_s"] = times[0]
-        out["x_realtime_with_csv_read"] = duration / times[0]
         out["graph_s"] = best
-        out["x_realtime_graph"] = duration / best
+        out["graph_x_realtime"] = duration / best
         sos = design_bandpass(10000.0, 50.0, 600.0, 4)
         fbest = float("inf")
         for _ in range(repeats):
             t0 = time.perf_counter()
-            sosfilt(sos, data, axis=0)
+            sosfilt(sos, rec.samples, axis=0)
             fbest = min(fbest, time.perf_counter() - t0)
         out["floor_sosfilt_s"] = fbest
         out["floor_x_realtime"] = duration / fbest
-        out["scene_over_floor"] = best / fbest
+        out["graph_over_floor"] = best / fbest
     return out
 
 
