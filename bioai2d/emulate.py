@@ -2,16 +2,22 @@
 
 It creates a pty pair, prints the slave's path (the "device" to give the
 ``serial`` stage as ``port``; ``--link`` also points a symlink at it, as
-``/dev/serial/by-id/...`` would), and streams simulated pad signals into it as
-frames of ``docs/serial-protocol.md`` (binary, or text lines), in real time at
-``--rate``. Faults can be injected to watch the parser cope: dropped frames,
+``/dev/serial/by-id/...`` would), and streams the pad simulator's output
+(:class:`bioai2d.sensor.simulator.Simulation` playing a scenario in a loop;
+or a recording, ``--input``) into it as frames of ``docs/serial-protocol.md``
+(binary, or text lines), in real time. By default the counts are quantised as
+the sensor profile's ADC would (its bits and range: int24 frames for the
+packaged 24-bit one), which is also what the ``serial`` stage assumes by
+default. Faults can be injected to watch the parser cope: dropped frames,
 corrupted bytes, truncated frames, a wrong channel count, a wrong baud rate
 (the bytes a UART reading at another rate would see), and unplugging.
 
 The emulator behaves like a device: it never blocks on a slow reader. Its
-output is written non-blocking; when the pty's buffer and its own (64 KB) are
-full, new frames are dropped (counted as ``overflow``), and the sequence
-numbers still advance, so the host sees a gap, as it would with real hardware.
+output is written non-blocking; when the pty's buffer and its own
+(:data:`MAX_PENDING`) are full, new frames are dropped (counted as
+``overflow``), and the sequence numbers still advance, so the host sees a
+gap, as it would with real hardware. That includes the time before anyone
+opens the port: the host's first read is then a backlog followed by a gap.
 
 :class:`DeviceStream` (signal -> wire bytes with faults) is pure and is what
 the tests and the benchmark drive directly.
@@ -139,6 +145,7 @@ class StreamStats:
     corrupted_bytes: int = 0
     overflow: int = 0  # frames lost because nobody read (see MAX_PENDING)
     bytes: int = 0  # bytes written
+    max_late: float = 0.0  # s: the most this process fell behind its schedule (CPU starvation, not the host)
 
 
 class DeviceStream:
@@ -241,6 +248,8 @@ class PtyDevice:
 
     def __init__(self, link: Path | None = None):
         self.link = link
+        # The slave end stays open here too, as a device's tty exists whether or
+        # not a host has it open: writes never fail for want of a reader.
         self.master, self.slave = os.openpty()
         # Raw from the start, so the bytes pass unchanged even before the host
         # configures the port (no echo, no newline translation).
@@ -354,6 +363,8 @@ def run(args: argparse.Namespace) -> int:
                           offset=offset, line_counter=args.line_counter, line_counts=args.line_counts,
                           start_seq=args.start_seq, faults=faults)
     link = Path(args.link) if args.link else None
+    if link is not None and not link.parent.is_dir():
+        raise UserError(f"--link {link}: no such directory {link.parent}")
     stop = {"flag": False}
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -385,6 +396,7 @@ def run(args: argparse.Namespace) -> int:
                 _announce(dev, args)
             due = int((now - t0) / frame_s)
             if due > sent:
+                stream.stats.max_late = max(stream.stats.max_late, (due - sent - 1) * frame_s)
                 data = stream.next_frames(due - sent)  # the device samples whether or not anyone listens
                 if dev is None or len(out) + len(data) > MAX_PENDING:
                     stream.stats.overflow += due - sent

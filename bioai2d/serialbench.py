@@ -12,6 +12,9 @@ over ``seconds``:
   place), per second of wall time, i.e. the share of one core (target < 5 %);
 * ``process_cpu_share``: this whole process (runtime, event loop, reads, the
   null sink), the ceiling of what the serial path costs;
+* ``full_read_ms``: the parse of one read of the largest size the stage
+  takes at once (``READ_SIZE`` bytes, e.g. after a stall), measured
+  in-process: the longest the read callback can hold the event loop;
 * ``loop_lag_ms_max`` / ``_p99``: how late a 1 ms timer fires, i.e. how long
   the event loop is ever held, measured after the CPU window (the probe's
   own wakeups cost CPU); ``idle_loop_lag_*`` is the same probe before the
@@ -95,6 +98,29 @@ async def _measure(cfg_path: Path, seconds: float, warmup: float, frame: int) ->
     }
 
 
+def _full_read_ms(fmt: int, mode: str) -> float:
+    """Milliseconds to parse one READ_SIZE read (best of 20): the callback's worst case."""
+    from bioai2d_plugins.serial_source import READ_SIZE
+
+    from .emulate import DeviceStream
+    from .serialproto import FrameParser, IndexClock, LineParser
+
+    sig = np.random.default_rng(0).normal(0, 0.05, (20000, 4))
+    wire = DeviceStream(sig, mode=mode, fmt=fmt, scale=2.98e-7 if fmt > 2 else 1e-4, line_counter=True).next_frames(400)
+    chunk = wire[:READ_SIZE]
+    best = float("inf")
+    for _ in range(20):
+        parser = FrameParser() if mode == "binary" else LineParser()
+        parser.feed(wire[READ_SIZE : READ_SIZE + 400])  # in sync, as mid-stream
+        clock = IndexClock(10000.0)
+        t0 = time.perf_counter()
+        placed, _ = clock.place(parser.feed(chunk), 0.0)
+        for pl in placed:
+            pl.raw * 1e-4  # noqa: B018 - the conversion to volts the stage does per block
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
+
+
 def bench_serial(
     seconds: float = 10.0,
     rate: float = 10000.0,
@@ -102,6 +128,7 @@ def bench_serial(
     mode: str = "binary",
     poll: float = 0.005,
     warmup: float = 1.0,
+    fmt: int | None = None,
 ) -> dict[str, Any]:
     from .bench import _register_noop
 
@@ -114,6 +141,10 @@ def bench_serial(
                "--frame", str(frame), "--mode", mode, "--stats", str(stats)]
         if mode == "line":
             cmd.append("--line-counter")  # so that lost lines are counted too
+        scale = ""
+        if fmt is not None:  # default: what the sensor profile's ADC needs (int24)
+            cmd += ["--format", str(fmt), "--scale", "1e-4"]
+            scale = ", scale: 1.0e-4"
         emu = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             if not emu.stdout or not emu.stdout.readline():
@@ -122,7 +153,7 @@ def bench_serial(
             cfg.write_text(
                 "nodes:\n"
                 f"  source: {{plugin: serial, params: {{port: '{link}', rate: {rate}, mode: {mode}, "
-                f"poll: {poll}, report_interval: 0}}}}\n"
+                f"poll: {poll}, report_interval: 0{scale}}}}}\n"
                 "  sink: {plugin: _bench_null, inputs: {events: [source.samples, source.gap]}}\n"
                 "runtime: {watch: false}\n"
             )
@@ -135,7 +166,10 @@ def bench_serial(
                 emu.kill()
         if stats.exists():
             emu_stats = json.loads(stats.read_text())
+            out["format"] = emu_stats["format"]
+            out["full_read_ms"] = _full_read_ms(int(emu_stats["format"]), mode)
             out["emulator_frames"] = emu_stats["frames"]
             out["emulator_bytes"] = emu_stats["bytes"]
-            out["emulator_overflow_frames"] = emu_stats["overflow"]
+            out["emulator_overflow_frames"] = emu_stats["overflow"]  # includes the time before the port opened
+            out["emulator_max_late_s"] = emu_stats["max_late"]  # > ~0.2 s: the emulator itself was starved
     return out

@@ -115,6 +115,8 @@ class SerialSource(Source):
         "4-channel ADC over a serial port (COBS binary frames or text lines): gaps, reconnect, clear errors"
     )
     outputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock, "gap": Gap}
+    #: Seconds over which the device's sample rate is compared with ``rate``.
+    RATE_WINDOW: ClassVar[float] = 10.0
 
     class Params(StageParams):
         port: str | None = Field(
@@ -652,19 +654,23 @@ class SerialSource(Source):
                 self.ctx.report("counters", port=self.port_label, **c)
 
     def _check_rate(self, now: float) -> None:
-        """Warn once if the device's sample rate is clearly not ``rate`` (the index would drift)."""
+        """Warn once if the device's sample rate is clearly not ``rate`` (the index would drift).
+
+        Over RATE_WINDOW seconds of samples received, skipping any window with a gap,
+        a reset or a stall in it (a backlog or a loss is not a rate).
+        """
         st = self._parser.stats
-        got = st.samples + st.missing
-        if self._rate_mark is None:
-            self._rate_mark = (now, got, self.reconnects)
+        mark = (now, st.samples, st.gaps + st.resets + self.reconnects)
+        if self._rate_mark is None or self._stalled:
+            self._rate_mark = None if self._stalled else mark
             return
-        t0, n0, rc = self._rate_mark
-        if now - t0 < 10.0:
+        t0, n0, events = self._rate_mark
+        if now - t0 < self.RATE_WINDOW:
             return
-        self._rate_mark = (now, got, self.reconnects)
-        if rc != self.reconnects or self._rate_told or self._stalled:
+        self._rate_mark = mark
+        if events != mark[2] or self._rate_told:
             return
-        measured = (got - n0) / (now - t0)
+        measured = (st.samples - n0) / (now - t0)
         if abs(measured / self.rate - 1) > 0.2:
             self._rate_told = True
             self.ctx.report("rate_mismatch", port=self.port_label, measured=round(measured, 1),

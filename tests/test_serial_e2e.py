@@ -86,3 +86,62 @@ async def test_emulated_device_to_touch_events(tmp_path):
         errors.append(np.hypot(ev["x"] - rec.truth_x[k], ev["y"] - rec.truth_y[k]))
         assert ev["sigma"] > 0 and ev["force"] > 0
     assert max(errors) < POSITION_TOLERANCE_MM, f"max position error {max(errors):.2f} mm"
+
+
+async def test_emulator_unplug_and_replug_each_connection_is_exactly_the_recording(tmp_path):
+    import stages  # noqa: F401  (registers t_collect)
+    from stages import Collect
+
+    from bioai2d.csvio import read_csv
+    from bioai2d.serialproto import quantize
+
+    rec = generate(duration=4.0, seed=5)
+    csv, _ = rec.write(tmp_path / "rec.csv")
+    link = tmp_path / "ttyBIOAI"
+    emu = subprocess.Popen([*BIN, "emulate-device", "--input", str(csv), "--link", str(link), "--format", "2",
+                            "--scale", "1e-4", "--unplug-every", "0.7", "--unplug-for", "0.3"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cfg = tmp_path / "g.yaml"
+    cfg.write_text(
+        "nodes:\n"
+        f"  source: {{plugin: serial, params: {{port: '{link}', scale: 1.0e-4, offset: 0.0, report_interval: 0,"
+        " reconnect_initial: 0.05, reconnect_max: 0.1}}\n"
+        "  sink: {plugin: t_collect, inputs: {events: [source.samples, source.gap]}}\n"
+        "runtime: {watch: false}\n"
+    )
+    try:
+        assert (await asyncio.wait_for(asyncio.to_thread(emu.stdout.readline), 30)).startswith("/dev/")
+        rt = Runtime(load_config(cfg))
+        rt.build()
+        await rt.start()
+        sink = Collect.instances["sink"]
+        try:
+            t_end = time.monotonic() + 30
+            while len([s for s in sink.status if s.kind == "synced"]) < 3:
+                assert time.monotonic() < t_end, [(s.kind, s.detail) for s in sink.status]
+                await asyncio.sleep(0.05)
+        finally:
+            await rt.stop()
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    kinds = [s.kind for s in sink.status if s.node == "source"]
+    assert kinds.count("disconnected") >= 2 and kinds.count("reconnected") >= 2
+    synced = [s.detail for s in sink.status if s.kind == "synced"]
+    blocks = [m for t, m in sink.got if t == "samples"]
+    n = rec.samples.shape[0]
+    # what the emulator streams: the CSV's values (7 digits), quantised as an int16 ADC at 0.1 mV
+    expect = quantize(read_csv(csv).data, 1e-4, 0.0, 2).astype(np.int16) * 1e-4
+    # Within each connection, stream index i is device sample seq + (i - index): exactly the recording.
+    bounds = [d["index"] for d in synced] + [float("inf")]
+    checked = 0
+    for b in blocks:
+        k = max(j for j, start in enumerate(bounds[:-1]) if start <= b.index)
+        rows = (synced[k]["seq"] + b.index - synced[k]["index"] + np.arange(b.n)) % n
+        assert np.array_equal(b.data, expect[rows])
+        checked += b.n
+    assert checked > 10000
+    gaps = [m for t, m in sink.got if t == "gap"]
+    assert [g.reason for g in gaps if g.reason == "reconnect"] and all(g.missing >= 0 for g in gaps)
+    for d in synced[1:]:  # every replug jumped the index forward: time stays the sample index
+        assert d["gap"] > 0

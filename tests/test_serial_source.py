@@ -310,6 +310,26 @@ async def test_wrong_channel_count_is_a_clear_error_and_the_stage_is_restarted(t
         await rt.stop()
 
 
+async def test_a_device_faster_than_the_configured_rate_is_reported(tmp_path, link, device, monkeypatch):
+    from bioai2d_plugins.serial_source import SerialSource
+
+    monkeypatch.setattr(SerialSource, "RATE_WINDOW", 0.5)
+    rt, sink = await started(config(tmp_path, params(link, rate=5000.0)))
+    try:
+        await connected(sink)
+        t0, sent = time.monotonic(), 0
+        while not statuses(sink, "rate_mismatch") and time.monotonic() - t0 < 10:
+            due = int((time.monotonic() - t0) * 10000) // 10 * 10  # the device really runs at 10 kHz
+            if due > sent:
+                await send(device[0], b"".join(encode_frame(k, np.zeros((10, 4), int)) for k in range(sent, due, 10)))
+                sent = due
+            await asyncio.sleep(0.005)
+        (r,) = statuses(sink, "rate_mismatch")
+        assert r.detail["measured"] > 1.2 * 5000 and "set rate to the device's sample rate" in r.detail["error"]
+    finally:
+        await rt.stop()
+
+
 @pytest.mark.parametrize(
     "bad, needle",
     [
