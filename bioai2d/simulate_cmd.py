@@ -4,7 +4,7 @@
 
 The recording format follows ``REC``'s extension: ``.csv`` is DESIGN.md's CSV
 interchange with sidecars (``REC.truth.csv``: every pulse's t, x, y, force,
-kind, charge, current; ``REC.gestures.csv``: every gesture's t_start, t_end,
+phase, charge, current; ``REC.gestures.csv``: every gesture's t_start, t_end,
 gesture, emotion, participant, ...; ``REC.annotations.jsonl``: dropped-sample
 spans), the profile in a ``# bioai2d-profile:`` comment; ``.mcap`` is the
 native format (its pulse and gesture annotation tracks), when installed.
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     gen = time.perf_counter() - t0
     files = writer(out, result)
     wrote = time.perf_counter() - t0 - gen
-    n_rel = int((result.pulses.kind == "release").sum())
+    n_rel = int((result.pulses.phase == "release").sum())
     print(f"simulated {result.duration:g} s ({result.samples.shape[0]} samples at {result.rate:g} Hz): "
           f"{len(result.gestures)} gestures, {len(result.pulses)} pulses ({n_rel} releases), "
           f"profile {profile.name}, seed {result.seed}", file=sys.stderr)

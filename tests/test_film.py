@@ -149,3 +149,97 @@ def test_get_film_is_shared(film):
     assert get_film() is film
     assert get_film(100, 100, 101) is film
     assert not film.node_fractions.flags.writeable
+
+
+# ------------------------------------------------------- profiles: non-uniform film, electrodes
+
+from bioai2d.sensor.film import film_for_profile, thickness_map  # noqa: E402
+from bioai2d.sensor.profile import SensorProfile, default_profile  # noqa: E402
+
+
+def _ring(edge_thickness=3.0, edge_width=8.0, marangoni=0.0, nodes=61):
+    return SensorProfile(film={"nodes": nodes, "nonuniformity": {
+        "model": "edge", "edge_thickness": edge_thickness, "edge_width": edge_width, "marangoni": marangoni}})
+
+
+def test_default_profile_film_is_the_default_film(film):
+    f = film_for_profile(default_profile())
+    assert f is film_for_profile(default_profile())  # factorised once
+    x, y = _points(50, seed=4)
+    assert np.allclose(f.split(x, y), film.split(x, y), atol=1e-13)
+
+
+def test_coffee_ring_film_conserves_current_and_keeps_the_symmetries():
+    f = film_for_profile(_ring())
+    x, y = _points(100, seed=5)
+    s = f.split(x, y)
+    assert np.allclose(s.sum(axis=-1), 1.0, atol=1e-12) and np.all(s > 0)
+    # a symmetric rim keeps the pad's mirror symmetries
+    assert np.allclose(f.split(W - x, y)[:, [3, 2, 1, 0]], s, atol=1e-9)
+    assert np.allclose(f.split(y, x)[:, [0, 3, 2, 1]], s, atol=1e-9)
+    # the reciprocity shortcut still equals a direct solve of the non-uniform network
+    L = f._assemble().tocsc() / f.sheet_resistance
+    nx, ny = f.nodes
+    for ix, iy in [(5, 7), (30, 30), (50, 12)]:
+        e = np.zeros(nx * ny)
+        e[iy * nx + ix] = 1.0
+        v = spla.spsolve(L, e)
+        assert np.allclose(f.split(*f.node_xy(ix, iy)), v[f._corner_nodes] / f.r_ex, rtol=1e-8)
+
+
+def test_the_rim_thickness_moves_the_ratio_span_monotonically():
+    """With point electrodes the split is dominated by the spreading resistance
+    round each corner electrode (see the module doc). The corners lie in the
+    rim, so a thicker rim lowers that resistance and lets the film's bulk speak:
+    the ratios spread; a thinner rim squeezes them. Either way they stay
+    monotone: the isolines bend (Supp. Fig. 15a(ii)) but still order the pad."""
+    g = np.linspace(10, 90, 9)
+    spans = []
+    for f in (film_for_profile(_ring(0.3)), Film(nodes=(61, 61)), film_for_profile(_ring(2.0)),
+              film_for_profile(_ring(5.0))):
+        rx, _ = f.ratios(g, np.full_like(g, 50.0))
+        assert np.all(np.diff(rx) > 0)
+        spans.append(rx[-1] - rx[0])
+    assert spans == sorted(spans) and spans[0] < spans[-1] / 2
+
+
+def test_uniform_thickness_is_a_lower_sheet_resistance():
+    t = np.full((41, 41), 4.0)
+    a = Film(nodes=(41, 41), thickness=t)
+    b = Film(nodes=(41, 41), sheet_resistance=DEFAULT_SHEET / 4.0)
+    x, y = _points(30, seed=6)
+    assert np.allclose(a.split(x, y), b.split(x, y), atol=1e-12)
+
+
+DEFAULT_SHEET = Film(nodes=(3, 3)).sheet_resistance
+
+
+def test_grid_map_equals_the_same_map_given_parametrically():
+    p = _ring(3.0, 10.0, nodes=41)
+    t = thickness_map(p.film.nonuniformity, W, H, (41, 41))
+    grid = SensorProfile(film={"nodes": 41, "nonuniformity": {"model": "grid", "values": t.T.tolist()}})
+    x, y = _points(40, seed=7)
+    assert np.allclose(film_for_profile(grid).split(x, y), film_for_profile(p).split(x, y), atol=1e-12)
+
+
+def test_marangoni_variation_is_a_fixed_pad_and_breaks_the_symmetry():
+    a = thickness_map(_ring(marangoni=0.3).film.nonuniformity, W, H, (61, 61))
+    b = thickness_map(_ring(marangoni=0.3).film.nonuniformity, W, H, (61, 61))
+    assert np.array_equal(a, b)
+    sym = thickness_map(_ring().film.nonuniformity, W, H, (61, 61))
+    assert np.std(np.log(a / sym)) == pytest.approx(0.3, rel=0.05)
+    f = film_for_profile(_ring(marangoni=0.3))
+    assert not np.allclose(f.split(30.0, 50.0)[[3, 2, 1, 0]], f.split(70.0, 50.0), atol=1e-3)
+
+
+def test_electrodes_off_the_corners():
+    p = SensorProfile(film={"nodes": 51}, electrodes={"E1": [95, 95], "E2": [95, 5], "E3": [5, 5], "E4": [5, 95]})
+    f = film_for_profile(p)
+    want = np.array([[95, 95], [95, 5], [5, 5], [5, 95]])
+    assert np.all(np.abs(f.electrodes - want) <= f.dx / 2 + 1e-9)  # snapped to the nearest node
+    x, y = _points(60, seed=8)
+    assert np.allclose(f.split(x, y).sum(axis=-1), 1.0, atol=1e-12)
+    for k, (ex, ey) in enumerate(f.electrodes):
+        assert np.argmax(f.split(ex + 1.0 * np.sign(50 - ex), ey + 1.0 * np.sign(50 - ey))) == k
+    with pytest.raises(ConfigError, match="same film node"):
+        Film(nodes=(11, 11), electrodes=[(100, 100), (100, 0), (0, 0), (0.5, 0.5)])

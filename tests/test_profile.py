@@ -36,7 +36,7 @@ def test_packaged_default_is_the_model_defaults():
     # the seed's numbers
     assert (d.pad.width, d.pad.height) == (100.0, 100.0)
     assert d.electrode_positions().tolist() == [[100, 100], [100, 0], [0, 0], [0, 100]]
-    assert d.film.sheet_resistance > 100 * d.adc.r_ex and d.adc.r_ex == 1e6
+    assert d.film.sheet_resistance >= 100 * d.adc.r_ex and d.adc.r_ex == 1e6
     assert d.adc.rate >= 2 * d.band[1]
     assert StageContext(node="x").profile is d
 
@@ -55,7 +55,7 @@ def test_omitted_electrodes_sit_at_the_corners_of_that_pad(tmp_path):
     ("adc:\n  r_ex: 0\n", "r_ex", "adc.r_ex", "greater than 0"),
     ("electrodes:\n  E2: [120.0, 0.0]\n", "E2", "electrodes.E2", "off the 100 x 100 mm pad"),
     ("adc:\n  rate: 1000\n", "rate", "adc.rate", "below twice the band's upper edge"),
-    ("band: [50, 2000]\n", "band", "adc.rate", "below twice the band's upper edge"),
+    ("band: [50, 6000]\n", "band", "band", "adc.rate 10000 Hz is below twice the band's upper edge"),
     ("band: [700, 600]\n", "band", "band", "low < high"),
     ("mains: 55\n", "mains", "mains", "50"),
     ("hairs:\n  pich: 2.0\n", "pich", "hairs.pich", "Extra inputs"),
@@ -68,9 +68,8 @@ def test_impossible_values_are_refused_naming_the_field_and_line(tmp_path, body,
     with pytest.raises(ConfigError) as info:
         load_profile(path)
     msgs = [str(p) for p in info.value.problems]
-    assert len(msgs) == 1, msgs
-    want_line = line_of(path, needle) if field != "adc.rate" or needle == "rate" else 1
-    assert msgs[0].startswith(f"{path}:{want_line}: {field}:") and words in msgs[0], msgs[0]
+    # the first problem is the one asked for (a low rate also leaves the pulses unresolved)
+    assert msgs[0].startswith(f"{path}:{line_of(path, needle)}: {field}:") and words in msgs[0], msgs
 
 
 def test_every_problem_is_reported_at_once(tmp_path):

@@ -369,10 +369,13 @@ def _stroke(G, tr, t, t1, fingers: int):
     direction = 1.0
     line = None
     while True:
-        v = G.draw("speed", jitter=True)
-        T = G.draw("duration", jitter=True)
-        L = min(max(v * T, 20.0), max(20.0, min(usable, 85.0)))
-        T = L / v
+        v = G.draw("speed", jitter=True)  # the plateau speed
+        T = G.draw("duration", jitter=True)  # the sweep's time, ramps included
+        ramp = min(0.1 * T, 0.05)
+        lo_t, hi_t = RANGES["stroke"]["duration"]
+        L = v * (T - ramp)
+        L = min(max(L, 20.0), max(20.0, min(usable, 85.0)), v * (hi_t - ramp))
+        T = L / v + ramp
         rise = G.rng.uniform(0.04, 0.08)
         total = T + 2 * rise
         if t + total > t1:
@@ -384,8 +387,7 @@ def _stroke(G, tr, t, t1, fingers: int):
         (ax, ay), ux, uy = line
         sx, sy = (ax, ay) if direction > 0 else (ax + ux * L, ay + uy * L)
         dx, dy = ux * L * direction, uy * L * direction
-        # a smooth trapezoid: the sweep's plateau speed is v*T/(T - ramp)
-        ramp = min(0.1 * T, 0.05)
+        # a smooth trapezoid: plateau speed v = L / (T - ramp)
 
         def path(u, s0, d, T=T, total=total, rise=rise, ramp=ramp):
             tt = u * total - rise  # stationary while the force rises and falls
@@ -400,7 +402,7 @@ def _stroke(G, tr, t, t1, fingers: int):
             ep = G.episode(t + lag, total, force * per[finger], rise, rise,
                            lambda u, s0=px, d=dx: path(u, s0, d), lambda u, s0=py, d=dy: path(u, s0, d), finger)
             tr.episodes.append(ep)
-        tr.actions.append({"t_on": t, "t_off": t + total, "force": force, "speed": L / (T - ramp),
+        tr.actions.append({"t_on": t, "t_off": t + total, "force": force, "speed": v,
                            "duration": T, "length": L})
         direction = -direction
         t += total + (G.rng.uniform(0.03, 0.06) if back_and_forth else G.draw("pause", jitter=True))

@@ -10,11 +10,13 @@ Supp. Note 1 applied along the contact's path):
   engages the next; lifting off releases the hair under it. Every hair a
   moving contact passes therefore fires once: a stroke along the lattice at
   speed ``v`` fires at ``v / p`` (at an angle theta, ``v (|cos| + |sin|) / p``).
-* A hair needs time. Bending under a sliding finger, its contact area grows
-  as ``1 - (1 + t/tau) exp(-t/tau)`` (a critically damped hair), with ``tau`` the time constant
-  that governs how it springs back upright (``hairs.recovery``, spread
-  log-normally over the hairs by ``hairs.variability``). It fires only if it
-  reached ``fire_fraction`` of full contact before the finger left its cell,
+* A hair needs time. Under a sliding finger it bends as a critically damped
+  hair, ``1 - (1 + t/tau) exp(-t/tau)`` of the way, with ``tau`` the time
+  constant that also governs how it springs back upright (``hairs.recovery``,
+  spread log-normally over the hairs by ``hairs.variability``); the contact
+  area it can reach scales with how far it bent (the skin closes on it in the
+  last ``contact_time`` before it slips off, :mod:`bioai2d.sensor.tribo`). It
+  fires only if it bent ``fire_fraction`` of the way before the finger left its cell,
   and a hair engaged again before it recovered from its last release starts
   from ``1 - exp(-dt / tau)`` of full readiness. So the firing rate rises as
   ``v / p`` at slow strokes, peaks where the dwell ``p / v`` becomes

@@ -77,6 +77,13 @@ def lif_step(cfg: LifConfig, state: LifState, current: np.ndarray) -> list[tuple
     current = np.asarray(current, dtype=float)
     n, m = current.shape
     a, b, theta = cfg.a, cfg.b, cfg.threshold
+    if n and not np.any(state.refr):
+        # Most blocks fire nothing: one filter call over all neurons settles them
+        # (the same recurrence, column by column, as the per-neuron path below).
+        y, _ = lfilter([b], [1.0, -a], current, axis=0, zi=(a * state.u)[None, :])
+        if not np.any(y >= theta):
+            state.u = y[-1].copy()
+            return []
     spikes: list[tuple[int, int]] = []
     for j in range(m):
         x = current[:, j]

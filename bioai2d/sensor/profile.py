@@ -223,8 +223,10 @@ def check_profile(p: SensorProfile) -> list[tuple[Loc, str]]:
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
         out.append((("band",), f"[{lo:g}, {hi:g}] Hz: need 0 < low < high"))
     elif p.adc.rate < 2 * hi:
-        out.append((("adc", "rate"), f"{p.adc.rate:g} Hz is below twice the band's upper edge "
-                                     f"(2 x {hi:g} Hz = {2 * hi:g} Hz): the pulses would alias"))
+        # reported where the user wrote it: at the rate, or at the band if only that was changed
+        where = ("adc", "rate") if "rate" in p.adc.model_fields_set else ("band",)
+        out.append((where, f"adc.rate {p.adc.rate:g} Hz is below twice the band's upper edge "
+                           f"(2 x {hi:g} Hz = {2 * hi:g} Hz): the pulses would alias"))
     rlo, rhi = p.adc.range
     if not (math.isfinite(rlo) and math.isfinite(rhi) and rlo < rhi):
         out.append((("adc", "range"), f"[{rlo:g}, {rhi:g}] V: need low < high"))

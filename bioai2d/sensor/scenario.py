@@ -212,7 +212,9 @@ def scenario_from_data(data: Any, *, file: str, lines: Any, pad: tuple[float, fl
             try:
                 typed.append(_STEP_KINDS[kind].model_validate(raw))
             except ValidationError as exc:
-                problems.extend(pyd_problems(exc, ("session", i), file, lines, {}))
+                # named from the document's root, like every other problem here
+                problems.extend(Problem(q.file, q.line, f"session.{i}.{q.message}")
+                                for q in pyd_problems(exc, ("session", i), file, lines, {}))
         if problems:
             raise ConfigError(problems)
         data = {**data, "session": typed}

@@ -16,7 +16,7 @@ gives the same samples for any split of the stream (the ``simulator`` source
 relies on it) and :func:`simulate` writes exactly what the stream plays.
 
 Ground truth (:class:`SimulationResult`): every pulse (time, hair position,
-force, kind, charge, peak current) and every gesture (span, label, emotion,
+force, phase, charge, peak current) and every gesture (span, label, emotion,
 participant), as plain arrays and dicts: ``pulse_rows()``/``gesture_rows()``
 are the annotation tracks a recording stores (the native writer's ``pulse``
 and ``gesture`` kinds; the CSV sidecars ``REC.truth.csv``/``REC.gestures.csv``).
@@ -51,7 +51,7 @@ CHUNK = 1 << 16
 class PulseTable:
     """Ground-truth pulses as parallel arrays, in time order.
 
-    ``kind``: ``release`` (a hair slipping off and snapping back: the spike)
+    ``phase``: ``release`` (a hair slipping off and snapping back: the spike)
     or ``engage`` (a landing finger compressing a hair fast enough for its
     lobe to reach the signal band). ``t`` the peak of |I|, ``x, y`` the hair
     (mm), ``force`` the contact's peak force while on that hair (N),
@@ -63,7 +63,7 @@ class PulseTable:
     x: np.ndarray
     y: np.ndarray
     force: np.ndarray
-    kind: np.ndarray
+    phase: np.ndarray
     charge: np.ndarray
     current: np.ndarray
     gesture: np.ndarray
@@ -145,17 +145,17 @@ class Session:
         fast = np.flatnonzero(ev.landing & (ev.t_app + ev.t_grow <= 1.0 / self.profile.band[0]))
         t_eng, i_eng = ev.engage_peaks(tr, fast)
         q_eng = ev.charge_scale[fast] * (tr.q_sc(tr.c_air(tr.d0)) - tr.q_sc(c0 + tr.c_con(ev.area[fast])))
-        kind = np.array(["release"] * n + ["engage"] * fast.size, dtype=object)
+        phase = np.array(["release"] * n + ["engage"] * fast.size, dtype=object)
         t = np.concatenate([t_rel, t_eng])
         idx = np.concatenate([np.arange(n), fast])
-        table = PulseTable(t=t, x=ev.x[idx], y=ev.y[idx], force=ev.force[idx], kind=kind,
+        table = PulseTable(t=t, x=ev.x[idx], y=ev.y[idx], force=ev.force[idx], phase=phase,
                            charge=np.concatenate([q_rel, q_eng]), current=np.concatenate([i_rel, i_eng]),
                            gesture=ev.gesture[idx], contact=ev.contact[idx])
         return table.select(np.argsort(t, kind="stable"))
 
     def release_reference(self) -> float | None:
         """The SNR reference: median peak electrode voltage over the four channels (V)."""
-        rel = self.pulses.current[self.pulses.kind == "release"]
+        rel = self.pulses.current[self.pulses.phase == "release"]
         return float(np.median(np.abs(rel)) * self.r_ex / 4.0) if rel.size else None
 
     # -------------------------------------------------------------- render
@@ -301,10 +301,10 @@ class SimulationResult:
 
     def pulse_rows(self) -> list[dict[str, Any]]:
         """One mapping per true pulse: ``t, x, y, force`` first (s, mm, mm, N), then
-        ``kind, charge, current, gesture, contact``."""
+        ``phase, charge, current, gesture, contact`` (``kind`` is the annotation's own name)."""
         p = self.pulses
         return [{"t": float(p.t[i]), "x": float(p.x[i]), "y": float(p.y[i]), "force": float(p.force[i]),
-                 "kind": str(p.kind[i]), "charge": float(p.charge[i]), "current": float(p.current[i]),
+                 "phase": str(p.phase[i]), "charge": float(p.charge[i]), "current": float(p.current[i]),
                  "gesture": int(p.gesture[i]), "contact": int(p.contact[i])} for i in range(len(p))]
 
     def gesture_rows(self) -> list[dict[str, Any]]:
@@ -334,7 +334,7 @@ class SimulationResult:
                              [*self.comments(), "bioai2d-profile: " + profile_json])]
         stem = path.with_name(path.stem)
         rows = self.pulse_rows()
-        cols = ["t", "x", "y", "force", "kind", "charge", "current", "gesture", "contact"]
+        cols = ["t", "x", "y", "force", "phase", "charge", "current", "gesture", "contact"]
         written.append(_write_table(Path(f"{stem}.truth.csv"), cols, rows))
         grows = self.gesture_rows()
         gcols = ["t_start", "t_end", "gesture", "emotion", "participant"]

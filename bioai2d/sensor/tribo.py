@@ -16,10 +16,10 @@ short-circuit transferred charge is (eq. 11/12)::
 
 With Supp. Table 2 (sigma 8 uC/m^2, S 10 mm^2, eps_r 3, d1 100 um, C_D 200 pF,
 C_E 10 pF): ``sigma S = 80 pC``, and full contact (S1 = S) gives
-``C_Con = 2.66 pF``, ``C_Con (1/C_D + 1/C_E) = 0.279`` and ``Q_SC = 62.5 pC``:
-a contact moves at most ~17.5 pC. Through R_ex = 1 MOhm a release of that
-charge in a Gaussian pulse of sigma 0.5 ms peaks at 14 nA, i.e. 14 mV summed
-over the four electrodes.
+``C_Con = 2.66 pF``, ``C_Con (1/C_D + 1/C_E) = 0.279`` and ``Q_SC = 62.5 pC``
+(62.1 pC with the finger's 0.09 pF air gap): a contact moves at most ~17 pC.
+Through R_ex = 1 MOhm a release of that charge in a Gaussian pulse of sigma
+0.3 ms peaks at ~23 nA, i.e. ~23 mV summed over the four electrodes.
 
 An event's time course (all four phases are smooth, and the charge returns to
 its starting value, so each event's current integrates to zero):
@@ -35,7 +35,7 @@ its starting value, so each event's current integrates to zero):
    contact-area bump of Supp. Fig. 3, so the current is a biphasic spike;
 3. release at ``t_out``: the hair slips off and snaps back, S1 -> 0 as a
    Gaussian-smoothed step of sigma ``snap`` (the spike: the current's
-   Gaussian lobe, opposite in sign to the slow growth lobe);
+   Gaussian lobe, opposite in sign to the growth lobe);
 4. the finger leaves: the gap opens back to ``d0`` over ``t_leave``.
 
 :class:`HairEvents` holds many events as arrays; :meth:`HairEvents.current`
