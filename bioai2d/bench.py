@@ -212,11 +212,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--frame", type=int, default=10, help="samples per frame")
     p.add_argument("--mode", choices=("binary", "line"), default="binary")
     p.add_argument("--poll", type=float, default=0.005, help="the stage's read batching pause (s)")
+    p.add_argument("--format", type=int, choices=(2, 3, 4), default=None, dest="fmt",
+                   help="bytes per value in the frames (default: the sensor profile's ADC)")
     a = ap.parse_args(argv)
     if a.which == "serial":
         from .serialbench import bench_serial
 
-        _print("bench serial", bench_serial(a.seconds, a.rate, a.frame, a.mode, a.poll))
+        _print("bench serial", bench_serial(a.seconds, a.rate, a.frame, a.mode, a.poll, fmt=a.fmt))
         return 0
     if a.which == "process":
         _print("bench process", bench_process(a.config, a.duration, a.block, a.repeats))

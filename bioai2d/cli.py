@@ -40,6 +40,8 @@ COMMANDS: dict[str, str] = {
     "emulate-device": "bioai2d.emulate",
     "simulate": "bioai2d.simulate_cmd",
     "agent": "bioai2d.agent.command",
+    "train": "bioai2d.train_cmd",
+    "eval": "bioai2d.eval_cmd",
 }
 
 

@@ -119,6 +119,17 @@ def test_bad_recording_gives_one_located_message(tmp_path, content, line, needle
     assert "Traceback" not in r.stderr
 
 
+def test_process_a_live_scene_whose_source_publishes_gaps(recording, tmp_path):
+    """configs/serial.yaml publishes the serial source's gap events: a replay has
+    none, so process leaves that edge out and runs the rest of the scene."""
+    rec, csv = recording
+    out = tmp_path / "ev.jsonl"
+    r = bioai2d("process", str(REPO / "configs/serial.yaml"), "--input", str(csv), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    events = read_jsonl(out)
+    assert events and {e["topic"] for e in events} == {"touch"}
+
+
 def test_validate_stock_scenes():
     for scene in ("demo.yaml", "touchpad.yaml"):
         r = bioai2d("validate", str(REPO / "configs" / scene))

@@ -31,8 +31,13 @@ def for_processing(
         raise ConfigError(Problem(file, 0, f"process needs exactly one source node to replace, found: {names or 'none'}"))
     src = sources[0]
     replay_cls = registry.load(REPLAY_PLUGIN)
-    for e in config.out_edges(src.name):
-        if e.src_port not in replay_cls.outputs:
+    sink_names = {s.name for s in config.nodes.values() if issubclass(s.cls, Sink)}
+    # A live source may publish ports a replay has no equivalent for (a serial
+    # source's `gap` events): those only fed sinks, so they are simply not
+    # published in a batch run. A stage that computes from one cannot run.
+    unreplayable = [e for e in config.out_edges(src.name) if e.src_port not in replay_cls.outputs]
+    for e in unreplayable:
+        if e.dst not in sink_names:
             raise ConfigError(
                 Problem(file, e.line, f"source port {e.src_port!r} cannot be replayed (a replay provides: {', '.join(replay_cls.outputs)})")
             )
@@ -42,11 +47,12 @@ def for_processing(
     nodes = dict(config.nodes)
     nodes[src.name] = NodeSpec(src.name, REPLAY_PLUGIN, replay_cls, params, src.line)
 
-    sink_names = {s.name for s in config.nodes.values() if issubclass(s.cls, Sink)}
     kept_edges: list[EdgeSpec] = []
     published: list[EdgeSpec] = []
     seen: set[tuple[str, str]] = set()
     for e in config.edges:
+        if e in unreplayable:
+            continue
         if e.dst in sink_names:
             if (e.src, e.src_port) not in seen:
                 seen.add((e.src, e.src_port))

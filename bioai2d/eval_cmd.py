@@ -1,0 +1,129 @@
+"""``bioai2d eval``: classifier models on held-out participants -> the analogue of Supp. Table 4.
+
+    bioai2d eval [MODEL.onnx | DIR]... [--png DIR] [--threads N]
+                 [--test-participants N] [--test-population SEED] [--duration S]   # simulated people
+                 [--recording REC [--labels L.csv]]...                              # or your recordings
+
+For each model (default: the packaged one; a directory means every ``*.onnx``
+in it): gesture, emotion and joint accuracy per window, per episode (the
+stage's final verdict) and per trial (a whole labelled gesture), the median
+run time per window of the features and of the inference on ``--threads``
+(default 1) onnxruntime threads, and the file size; then the accuracy/run-time
+trade-off, sorted by run time. ``--png DIR`` writes each model's confusion
+matrices: the 24 joint labels (Supp. Fig. 28), the 8 gestures and the 3
+emotions (Supp. Fig. 27c, d), at the episode level.
+
+Needs no torch: the models run in onnxruntime, as in the daemon. The
+held-out people must not be among the model's training people: with the
+simulator's defaults they come from another population seed than ``bioai2d
+train``'s (and the command refuses the training population).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import UserError
+
+HELP = "evaluate classifier models on held-out participants: accuracy table, confusion PNGs, run time per window"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("models", nargs="*", metavar="MODEL", help="ONNX model files or directories (default: the packaged model)")
+    p.add_argument("--png", metavar="DIR", help="write confusion-matrix PNGs here")
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (run time is per window on these)")
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--markdown", action="store_true", help="print the table as Markdown only")
+    g = p.add_argument_group("data")
+    g.add_argument("--recording", action="append", default=[], metavar="REC", help="a labelled recording; repeat for more")
+    g.add_argument("--labels", action="append", default=[], metavar="CSV", help="labels for the preceding --recording")
+    g.add_argument("--test-participants", type=int, default=10, metavar="N", help="simulated held-out participants")
+    g.add_argument("--test-population", type=int, default=2, metavar="SEED", help="their population seed (not the training one)")
+    g.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of each label per participant")
+    g.add_argument("--cache", default=".bioai2d-cache", metavar="DIR", help="where windows are cached ('' = nowhere)")
+    g.add_argument("--workers", type=int, default=2, help="processes simulating participants")
+
+
+def _model_paths(args) -> list[Path]:
+    from .classify.model import default_model_path
+
+    if not args.models:
+        return [default_model_path()]
+    out: list[Path] = []
+    for m in args.models:
+        p = Path(m)
+        if p.is_dir():
+            found = sorted(p.glob("*.onnx"))
+            if not found:
+                raise UserError(f"{p}: no *.onnx models in this directory")
+            out.extend(found)
+        else:
+            out.append(p)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .classify import dataset
+    from .classify.evaluate import evaluate, marginal_confusions, table
+    from .classify.labels import EMOTIONS, GESTURES, JOINT
+    from .classify.model import load_model
+    from .classify.png import confusion_png
+
+    def log(s: str) -> None:
+        print(s, file=sys.stderr, flush=True)
+
+    if args.threads < 1:
+        raise UserError("--threads: need at least 1")
+    models = [load_model(p, threads=args.threads) for p in _model_paths(args)]
+    data: dict = {}
+
+    def windows_for(m):
+        key = (json.dumps(m.episodes.to_dict(), sort_keys=True), m.rate)
+        if key not in data:
+            if args.recording:
+                labels = [Path(x) for x in args.labels] + [None] * (len(args.recording) - len(args.labels))
+                data[key] = dataset.from_recordings(zip(map(Path, args.recording), labels), m.episodes)
+            else:
+                train_pop = m.meta.get("training", {}).get("population")
+                if train_pop is not None and int(train_pop) == args.test_population:
+                    raise UserError(f"--test-population {args.test_population} is the population {m.path.name} was trained on")
+                spec = dataset.SimSpec(args.test_population, args.test_participants, args.duration)
+                data[key] = dataset.simulated(spec, m.episodes, Path(args.cache) if args.cache else None,
+                                              args.workers, log)
+        return data[key]
+
+    reports = []
+    for m in models:
+        ws = windows_for(m)
+        if len(ws) and ws.rate != m.rate:
+            raise UserError(f"{m.path.name}: trained at {m.rate:g} Hz, the recordings are at {ws.rate:g} Hz")
+        log(f"evaluating {m.path.name} on {len(ws)} windows of {len(ws.participants)} held-out participants")
+        r = evaluate(m, ws)
+        reports.append(r)
+        if args.png:
+            d = Path(args.png)
+            d.mkdir(parents=True, exist_ok=True)
+            cg, ce = marginal_confusions(r.confusion)
+            sub = "episodes, rows true, columns predicted, % of row"
+            confusion_png(d / f"{r.name}_joint.png", r.confusion, list(JOINT), f"{r.name}: 24 labels ({sub})")
+            confusion_png(d / f"{r.name}_gesture.png", cg, list(GESTURES), f"{r.name}: gestures")
+            confusion_png(d / f"{r.name}_emotion.png", ce, list(EMOTIONS), f"{r.name}: emotions")
+    print(table(reports))
+    if not args.markdown and len(reports) > 1:
+        print("\naccuracy against run time (episode joint accuracy; features + inference per window, "
+              f"{args.threads} thread{'s' if args.threads > 1 else ''}):")
+        for r in sorted(reports, key=lambda r: r.feat_ms + r.infer_ms):
+            print(f"  {r.feat_ms + r.infer_ms:7.3f} ms  joint error {100 * (1 - r.episode.joint):6.2f} %  "
+                  f"(window {100 * (1 - r.window.joint):6.2f} %)  {r.name}")
+    if args.json:
+        out = [{"name": r.name, "model": r.model, "features": r.features, "feature_ms": r.feat_ms,
+                "inference_ms": r.infer_ms, "size_kb": r.size_kb,
+                **{lvl: vars(getattr(r, lvl)) for lvl in ("window", "episode", "trial")},
+                "confusion_joint": r.confusion.tolist()} for r in reports]
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    return 0

@@ -1,0 +1,189 @@
+"""``bioai2d train``: labelled windows -> a trained classifier exported as ONNX (needs torch).
+
+    bioai2d train --out MODEL.onnx [--model resnet|cnn_lstm|tcn] [--variant V] [--scales N] [--cols N]
+                  [--train-participants N] [--test-participants N] [--duration S]      # simulated data
+                  [--recording REC [--labels L.csv]]... [--holdout NAME]...            # your recordings
+    bioai2d train --suite DIR ...      # every row of the eval table (docs/classifier.md)
+
+Data: by default synthetic participants from the simulator (training and
+held-out people from different population seeds); with ``--recording``
+(repeatable; each with an optional ``--labels`` file, else its
+``REC.gestures.csv`` sidecar or its native gesture annotations) your own
+labelled recordings, with the participants named by ``--holdout`` kept out
+of training for the reported accuracy (else the last recording).
+
+Windows are cached (``--cache``, default ``.bioai2d-cache/``) so that the
+suite simulates each population once. torch is imported only when training
+starts: without it the command says how to install the CPU build.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from .errors import UserError
+
+HELP = "train a gesture/emotion classifier (simulated or your labelled recordings) and export it as ONNX"
+
+#: The eval table's rows (``--suite``): name -> (model, feature settings).
+SUITE: dict[str, tuple[str, dict]] = {
+    "cnn_lstm": ("cnn_lstm", {"kind": "waveform"}),
+    "tcn": ("tcn", {"kind": "waveform"}),
+    "resnet_cwt": ("resnet", {"variant": "cwt"}),
+    "resnet_cwt_force": ("resnet", {"variant": "cwt_force"}),
+    "resnet_cwt_freq": ("resnet", {"variant": "cwt_freq"}),
+    "resnet_cwt_freq_force": ("resnet", {"variant": "cwt_freq_force"}),
+    # the run-time trade-off: fewer/more scales, narrower/wider images
+    "resnet_cwt_freq_force_s16": ("resnet", {"variant": "cwt_freq_force", "scales": 16}),
+    "resnet_cwt_freq_force_s64": ("resnet", {"variant": "cwt_freq_force", "scales": 64}),
+    "resnet_cwt_freq_force_c32": ("resnet", {"variant": "cwt_freq_force", "cols": 32}),
+    "resnet_cwt_freq_force_c128": ("resnet", {"variant": "cwt_freq_force", "cols": 128}),
+}
+
+
+def add_data_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("data")
+    g.add_argument("--recording", action="append", default=[], metavar="REC",
+                   help="a labelled recording (.csv or .mcap); repeat for more")
+    g.add_argument("--labels", action="append", default=[], metavar="CSV",
+                   help="labels for the preceding --recording (t_start,t_end,gesture,emotion[,participant])")
+    g.add_argument("--holdout", action="append", default=[], metavar="NAME",
+                   help="participant (or recording stem) held out of training; default: the last recording")
+    g.add_argument("--train-participants", type=int, default=32, metavar="N", help="simulated training participants")
+    g.add_argument("--test-participants", type=int, default=10, metavar="N", help="simulated held-out participants")
+    g.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of each of the 24 labels per participant")
+    g.add_argument("--train-population", type=int, default=1, metavar="SEED", help="population seed of the training people")
+    g.add_argument("--test-population", type=int, default=2, metavar="SEED", help="population seed of the held-out people")
+    g.add_argument("--cache", default=".bioai2d-cache", metavar="DIR", help="where windows are cached ('' = nowhere)")
+    g.add_argument("--workers", type=int, default=2, help="processes simulating participants")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    out = p.add_mutually_exclusive_group(required=True)
+    out.add_argument("--out", metavar="MODEL.onnx", help="the model file to write")
+    out.add_argument("--suite", metavar="DIR", help="train every row of the eval table into DIR")
+    p.add_argument("--model", default="resnet", choices=["resnet", "cnn_lstm", "tcn"])
+    p.add_argument("--variant", default="cwt_freq_force", choices=["cwt", "cwt_freq", "cwt_force", "cwt_freq_force"],
+                   help="image input (Supp. Fig. 23a)")
+    p.add_argument("--scales", type=int, default=32, help="CWT scales (image rows)")
+    p.add_argument("--cols", type=int, default=64, help="image columns per window")
+    p.add_argument("--epochs", type=int, default=14)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    add_data_arguments(p)
+
+
+def load_data(args, config, log):
+    """(train, held-out) WindowSets, from recordings or the simulator."""
+    from .classify import dataset
+
+    if args.recording:
+        if len(args.labels) > len(args.recording):
+            raise UserError("more --labels than --recording")
+        labels = [Path(x) for x in args.labels] + [None] * (len(args.recording) - len(args.labels))
+        pairs = [(Path(r), lab) for r, lab in zip(args.recording, labels)]
+        ws = dataset.from_recordings(pairs, config)
+        hold = set(args.holdout) or {ws.participants[-1]}
+        unknown = hold - set(ws.participants)
+        if unknown:
+            raise UserError(f"--holdout {', '.join(sorted(unknown))}: no such participant "
+                            f"(there are {', '.join(ws.participants)})")
+        test = dataset.np.isin(dataset.np.array(ws.participants)[ws.group], list(hold))
+        if test.all():
+            raise UserError("every participant is held out: nothing is left to train on")
+        return ws.subset(~test), ws.subset(test)
+    cache = Path(args.cache) if args.cache else None
+    for n, what in ((args.train_participants, "--train-participants"), (args.test_participants, "--test-participants")):
+        if n < 1:
+            raise UserError(f"{what}: need at least 1")
+    if args.train_population == args.test_population:
+        raise UserError("--train-population and --test-population must differ (held-out people must be new)")
+    tr = dataset.simulated(dataset.SimSpec(args.train_population, args.train_participants, args.duration), config,
+                           cache, args.workers, log)
+    te = dataset.simulated(dataset.SimSpec(args.test_population, args.test_participants, args.duration), config,
+                           cache, args.workers, log)
+    return tr, te
+
+
+def train_one(arch: str, fc, train, test, config, args, out: Path, log) -> dict:
+    import numpy as np
+
+    from .classify import train as T
+    from .classify.dataset import DETECTOR
+    from .classify.evaluate import featurize, scores
+    from .classify.labels import EMOTIONS, GESTURES
+    from .classify.model import FORMAT
+
+    n = train.signal.shape[1]
+    shape = fc.input_shape(n)
+    log(f"{out.name}: {arch} on {fc.kind} {fc.variant if fc.kind == 'image' else ''} {shape}, "
+        f"{len(train)} training windows ({len(train.participants)} people), {len(test)} held out "
+        f"({len(test.participants)} people)")
+    Xtr, _ = featurize(train, fc, config.window_s)
+    Xte, _ = featurize(test, fc, config.window_s)
+    net = T.build(arch, shape)
+    hist = T.fit(net, Xtr, train.joint, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
+                 threads=args.threads, log=log, X_val=Xte, y_val=test.joint)
+    P = T.predict(net, Xte)
+    s = scores(P, test.gesture, test.emotion)
+    log(f"  held-out windows: gesture {100 * s.gesture:.2f} %, emotion {100 * s.emotion:.2f} %, joint {100 * s.joint:.2f} %")
+    meta = {
+        "format": FORMAT, "version": 1, "model": arch, "params": T.n_params(net),
+        "labels": {"gestures": list(GESTURES), "emotions": list(EMOTIONS)},
+        "features": fc.to_dict(), "episodes": config.to_dict(), "rate": train.rate, "factor": train.factor,
+        "window": n, "input_shape": list(shape), "detector": DETECTOR,
+        "training": {
+            "command": "bioai2d train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["train"] else "",
+            "data": ("simulated" if not args.recording else "recordings"),
+            "population": None if args.recording else args.train_population,
+            "heldout_population": None if args.recording else args.test_population,
+            "train_windows": len(train), "train_participants": len(train.participants),
+            "heldout_windows": len(test), "heldout_participants": len(test.participants),
+            "epochs": args.epochs, "seconds": round(hist["seconds"], 1), "seed": args.seed,
+            "heldout_window_accuracy": {"gesture": s.gesture, "emotion": s.emotion, "joint": s.joint},
+        },
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    T.export_onnx(net, shape, out, meta)
+    # the ONNX graph must compute what torch computed (the suite's own check; tests do it too)
+    from .classify.model import load_model
+
+    m = load_model(out)
+    diff = float(np.abs(m.predict(Xte[:256]) - P[:256]).max()) if len(Xte) else 0.0
+    meta["training"]["onnx_max_abs_diff"] = diff
+    out.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    log(f"  wrote {out} ({out.stat().st_size / 1024:.0f} KB; ONNX vs torch max |dp| {diff:.2e}) in {hist['seconds']:.0f} s")
+    return meta
+
+
+def run(args: argparse.Namespace) -> int:
+    from .classify.train import require_torch
+
+    require_torch()  # before any work: a clear message if torch is missing
+    from .classify.episodes import EpisodeConfig
+    from .classify.features import FeatureConfig
+
+    def log(s: str) -> None:
+        print(s, file=sys.stderr, flush=True)
+
+    config = EpisodeConfig()
+    t0 = time.perf_counter()
+    train, test = load_data(args, config, log)
+    log(f"data: {len(train)} training and {len(test)} held-out windows in {time.perf_counter() - t0:.0f} s")
+    if args.suite:
+        out_dir = Path(args.suite)
+        for name, (arch, kw) in SUITE.items():
+            fc = FeatureConfig(**{"scales": args.scales, "cols": args.cols, **kw})
+            train_one(arch, fc, train, test, config, args, out_dir / f"{name}.onnx", log)
+        return 0
+    kind = "image" if args.model == "resnet" else "waveform"
+    fc = FeatureConfig(kind=kind, variant=args.variant, scales=args.scales, cols=args.cols)
+    train_one(args.model, fc, train, test, config, args, Path(args.out), log)
+    return 0

@@ -1,0 +1,186 @@
+"""``classifier``: gesture and emotion verdicts from the touch episodes (ONNX, off the event loop).
+
+A thin adapter over the kernels of :mod:`bioai2d.classify`:
+
+* :class:`~bioai2d.classify.episodes.EpisodeSegmenter` cuts episodes out of
+  the spike stream (start at a spike, end after a quiet gap) into 1 s windows
+  of the decimated channel sum, with the window's spikes and touches;
+* :class:`~bioai2d.classify.features.Featurizer` turns a window into the
+  model's input (a CWT image with the spike frequency and the force painted in,
+  or a waveform: whatever the model file says);
+* onnxruntime runs the model (``threads`` intra-op threads);
+* :class:`~bioai2d.classify.labels.VerdictAccumulator` combines the windows
+  of an episode so far.
+
+Every window of an episode yields one ``gesture`` and one ``emotion`` verdict
+on the episode so far (same ``start``: the agent pairs them, and asks again
+only if a later window changes the emotion), with the marginal probabilities
+and the joint label (``stroke/positive``) of the 24-way output.
+
+Inputs: ``samples`` (the bandpassed blocks, ``filter.filtered``), ``spike``
+(``spikes.spike``) and ``touch`` (``locator.touch``, for the force). The
+model file (``model``; default: the one shipped in the package, trained on
+simulated data) is loaded and checked in ``prepare()``: a missing, non-ONNX or
+wrongly shaped file fails the load with a clear message, and a reload to such
+a file fails and keeps the running model. ``offload``: features and
+inference run in a worker thread, never on the event loop. Its only outputs
+are ``gesture`` and ``emotion``, so the runtime's demand pruning runs it only
+while something consumes them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from bioai2d.classify.episodes import EpisodeConfig, EpisodeEnd, EpisodeSegmenter, EpisodeState, Window
+from bioai2d.classify.features import Featurizer
+from bioai2d.classify.labels import VerdictAccumulator, marginals
+from bioai2d.classify.model import ClassifierModel, default_model_path, load_model
+from bioai2d.errors import InputError
+from bioai2d.messages import Emotion, Gesture, Message, SampleBlock, Spike, Touch
+from bioai2d.stage import Emitted, StageContext, StageParams, Transform
+
+
+@dataclass(frozen=True)
+class ClassifierHandover:
+    """What a classifier hands its successor: the segmentation and the open episode's evidence."""
+
+    rate: float
+    episodes: EpisodeConfig
+    state: EpisodeState
+    acc: dict[int, tuple[np.ndarray, int]]
+    counters: dict[str, float]
+
+
+class Classifier(Transform):
+    description: ClassVar[str] = "gesture (8) and emotion (3) of each touch episode: CWT features + ONNX model"
+    inputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock, "spike": Spike, "touch": Touch}
+    outputs: ClassVar[dict[str, type[Message]]] = {"gesture": Gesture, "emotion": Emotion}
+    offload: ClassVar[bool] = True
+
+    class Params(StageParams):
+        model: str | None = Field(None, description="ONNX model file (relative to the config); default: the packaged model, trained on simulated data")
+        threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op CPU threads")
+        gap_s: float | None = Field(None, gt=0, le=60, allow_inf_nan=False, description="quiet time that ends an episode (s); default: the model's")
+        lag_s: float | None = Field(None, gt=0, le=10, allow_inf_nan=False, description="how far the spike stream may trail the samples (s); default: the model's")
+
+    def __init__(self, params: StageParams, ctx: StageContext):
+        super().__init__(params, ctx)
+        self.model: ClassifierModel | None = None
+        self.seg: EpisodeSegmenter | None = None
+        self.featurizer: Featurizer | None = None
+        self.acc: dict[int, VerdictAccumulator] = {}
+        self.counters: dict[str, float] = {"windows": 0, "episodes": 0, "verdicts": 0, "late": 0,
+                                           "feature_s": 0.0, "inference_s": 0.0}
+
+    # ------------------------------------------------------------ lifecycle
+    def prepare(self) -> None:
+        p = self.params
+        path = self.ctx.resolve(p.model) if p.model else default_model_path()
+        # Raises ModelError (a UserError) for a missing / non-ONNX / wrongly shaped file:
+        # at load that stops the daemon with the message, at a reload it keeps the old graph.
+        self.model = load_model(path, threads=p.threads)
+        ep = self.model.episodes
+        over = {k: v for k, v in (("gap_s", p.gap_s), ("lag_s", p.lag_s)) if v is not None}
+        self.episodes = EpisodeConfig(**{**ep.to_dict(), **over}) if over else ep
+
+    def _start(self, rate: float) -> None:
+        m = self.model
+        assert m is not None
+        if abs(rate - m.rate) > 1e-9 * m.rate:
+            raise InputError(f"{self.ctx.node}: the model {m.path.name} was trained on {m.rate:g} Hz windows; "
+                             f"the samples come at {rate:g} Hz")
+        self.seg = EpisodeSegmenter(self.episodes, rate)
+        if self.seg.window // self.seg.factor != m.window:
+            raise InputError(f"{self.ctx.node}: windows of {self.seg.window // self.seg.factor} samples, "
+                             f"the model wants {m.window}")
+        self.featurizer = Featurizer(m.features, m.window, rate / self.seg.factor, self.episodes.window_s)
+
+    # ------------------------------------------------------------ messages
+    def process(self, port: str, msg: Message) -> Emitted:
+        if isinstance(msg, SampleBlock):
+            if self.seg is None:
+                self._start(float(msg.rate))
+            elif msg.rate != self.seg.rate:
+                raise InputError(f"{self.ctx.node}: sample rate changed from {self.seg.rate:g} to {msg.rate:g} Hz")
+            return self._verdicts(self.seg.samples(msg.index, msg.data))
+        if self.seg is None:
+            if isinstance(msg, (Spike, Touch)):
+                self._start(float(msg.rate))
+            else:
+                raise InputError(f"{self.ctx.node}: unexpected {type(msg).__name__} on {port!r}")
+        if isinstance(msg, Spike):
+            return self._verdicts(self.seg.spike(msg.index))
+        if isinstance(msg, Touch):
+            return self._verdicts(self.seg.touch(msg.index, msg.force))
+        raise InputError(f"{self.ctx.node}: unexpected {type(msg).__name__} on {port!r}")
+
+    def flush(self) -> Emitted:
+        return self._verdicts(self.seg.flush()) if self.seg is not None else []
+
+    def _verdicts(self, items: list) -> Emitted:
+        out: list[tuple[str, Message]] = []
+        m, fz, seg = self.model, self.featurizer, self.seg
+        for it in items:
+            if isinstance(it, EpisodeEnd):
+                self.acc.pop(it.episode, None)
+                self.counters["episodes"] += 1
+                continue
+            assert isinstance(it, Window)
+            t0 = time.perf_counter()
+            x = fz(it)
+            t1 = time.perf_counter()
+            joint = m.predict(x[None])[0]
+            self.counters["feature_s"] += t1 - t0
+            self.counters["inference_s"] += time.perf_counter() - t1
+            self.counters["windows"] += 1
+            p = self.acc.setdefault(it.episode, VerdictAccumulator(joint.size)).add(joint)
+            out.extend(self._messages(it, p))
+        self.counters["late"] = seg.state.late if seg is not None else 0
+        return out
+
+    def _messages(self, w: Window, p: np.ndarray) -> list[tuple[str, Message]]:
+        m = self.model
+        pg, pe = marginals(p, len(m.gestures), len(m.emotions))
+        j = int(p.argmax())
+        joint, jp = m.joint_labels[j], float(p[j])
+        common = dict(index=w.end, rate=w.rate, start=w.episode, joint=joint, joint_prob=jp)
+        g = Gesture(label=m.gestures[int(pg.argmax())], probs=tuple(zip(m.gestures, map(float, pg))), **common)
+        e = Emotion(label=m.emotions[int(pe.argmax())], probs=tuple(zip(m.emotions, map(float, pe))), **common)
+        self.counters["verdicts"] += 1
+        return [("gesture", g), ("emotion", e)]
+
+    def metrics(self) -> dict[str, float]:
+        c = self.counters
+        n = max(c["windows"], 1)
+        return {"windows": c["windows"], "episodes": c["episodes"], "late_spikes": c["late"],
+                "feature_ms": 1e3 * c["feature_s"] / n, "inference_ms": 1e3 * c["inference_s"] / n}
+
+    # ------------------------------------------------------------ hot-swap
+    def state(self) -> Any:
+        if self.seg is None:
+            return None
+        return ClassifierHandover(self.seg.rate, self.episodes, self.seg.state.copy(),
+                                  {k: (a.logsum.copy(), a.count) for k, a in self.acc.items()}, dict(self.counters))
+
+    def restore(self, state: Any) -> None:
+        """Continue the predecessor's segmentation if the episode settings are the same (the
+        open episode goes on; its evidence so far is kept if the new model has the same labels);
+        otherwise start afresh at the next block."""
+        if not isinstance(state, ClassifierHandover):
+            return
+        self.counters.update({k: v for k, v in state.counters.items() if k in self.counters})
+        if state.episodes != self.episodes:
+            return
+        self._start(state.rate)
+        self.seg.adopt(state.state)
+        for k, (logsum, count) in state.acc.items():
+            if logsum.size == len(self.model.joint_labels):
+                a = VerdictAccumulator(logsum.size)
+                a.logsum, a.count = logsum.copy(), count
+                self.acc[k] = a
