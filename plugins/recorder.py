@@ -107,6 +107,10 @@ class RecorderSink(Sink):
         self.dropped = 0
         self._warned_topics: set[str] = set()
         self._reopen: tuple[float, int, int | None] | None = None  # after a write error: rotate
+        # Bytes of the open segment's header, and how many segments in a row
+        # failed before holding a single chunk of data (a disk that stays full).
+        self._header_bytes = 0
+        self._barren = 0
 
     # ----------------------------------------------------------------- setup
 
@@ -177,6 +181,7 @@ class RecorderSink(Sink):
             self._die(f"cannot start the recording: {exc}")
             return False
         _CLAIMED.add(path)
+        self._header_bytes = self.writer.bytes_written
         self.paths.append(path)
         self.ctx.report("recording", path=str(path), segment=len(self.paths) - 1, rate=rate, channels=channels)
         return True
@@ -229,6 +234,20 @@ class RecorderSink(Sink):
         if self.params.on_error == "stop":
             self._die(str(exc))
             return
+        if w.bytes_written <= self._header_bytes:
+            # This segment never held data: it is only clutter, and a second one
+            # in a row means the disk stays full, so rotating again is pointless.
+            self._barren += 1
+            try:
+                w.path.unlink()
+                self.paths.remove(w.path)
+            except (OSError, ValueError):
+                pass
+            if self._barren >= 2:
+                self._die(f"the disk stays full: {exc}")
+                return
+        else:
+            self._barren = 0
         # Rotate: the next messages open a new segment (with the same rate and channels).
         self._reopen = (w.rate, w.channels, w.next_index)
 

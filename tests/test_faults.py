@@ -385,6 +385,11 @@ async def test_disk_full_under_the_recorder(tmp_path, rec_csv, tiny_fs):
             assert np.array_equal(r.samples, seg)
         r.close()
     assert got[0][2] > 0, "nothing of the first segment reads back"
+    # The first file is cut back to its last whole chunk (no torn record), and a
+    # disk that stays full is not answered by a string of empty segments.
+    assert got[0][3] is None or "footer" in got[0][3].reason, got[0]
+    assert all(n > 0 for _, _, n, _ in got), f"segments without data left behind: {got}"
+    assert any(s.get("kind") == "recording_stopped" for s in write_errors + errors) or len(got) <= 3
     print(f"\ndisk full ({how}) under the recorder: {len(write_errors)} write_error reports, {len(errors)} errors, "
           f"{len(restarts)} restarts; files (name, bytes, samples that read back, damage): {got}; "
           f"websocket got {n_touch}+ touches meanwhile; exit {code}")

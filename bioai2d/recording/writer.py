@@ -101,7 +101,10 @@ class RecordingWriter:
         self._meta_index = mcap.metadata_index(len(head), len(meta), fmt.HEADER_METADATA)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file: IO[bytes] | None = open(self.path, "xb" if exclusive else "wb")
+            # Unbuffered: write_sealed already hands over whole chunks, and after a
+            # failed write nothing may linger in a buffer that close() would
+            # flush behind the cut-back (a torn record at the end of the file).
+            self._file: IO[bytes] | None = open(self.path, "xb" if exclusive else "wb", buffering=0)
         except FileExistsError:
             raise UserError.at(self.path, 0, "already exists (not replaced)") from None
         except OSError as exc:
@@ -298,13 +301,15 @@ class RecordingWriter:
         if f is None or self.failed is not None:
             raise UserError.at(self.path, 0, f"not writable any more: {self.failed or 'closed'}")
         try:
-            f.write(data)
-            f.flush()
+            view = memoryview(data)
+            while view:  # a raw write may take only part of the bytes
+                n = f.write(view)
+                view = view[n:]
         except OSError as exc:
             self.failed = exc
             try:  # a torn chunk at the end would read as damage: cut it off
+                os.ftruncate(f.fileno(), self._good)
                 f.seek(self._good)
-                f.truncate(self._good)
             except (OSError, ValueError):
                 pass
             raise UserError.at(self.path, 0, f"write failed at byte {self._good}: {exc.strerror or exc}") from None
