@@ -299,18 +299,26 @@ def _parse_ref(ref: str) -> tuple[str, str] | None:
     return (node, port) if node and port else None
 
 
+def read_yaml_file(path: str | Path, what: str = "config") -> tuple[Any, "YamlLines"]:
+    """Read a YAML file keeping lines; a missing or unreadable file is one located ConfigError.
+
+    ``what`` names the kind of file in the message ("config", "sensor profile", ...).
+    """
+    file = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(Problem(file, 0, f"no such {what} file")) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(Problem(file, 0, f"cannot read {what}: {exc}")) from None
+    return load_yaml(text, file)
+
+
 def load_config(path: str | Path, overrides: list[str] | None = None, text: str | None = None) -> GraphConfig:
     """Read, validate and wire a graph config; ConfigError lists every problem found."""
     path = Path(path)
     file = str(path)
-    if text is None:
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ConfigError(Problem(file, 0, "no such config file")) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(Problem(file, 0, f"cannot read config: {exc}")) from None
-    data, lines = load_yaml(text, file)
+    data, lines = read_yaml_file(path) if text is None else load_yaml(text, file)
     overrides = overrides or []
     problems = apply_overrides(data, overrides)
     overridden: dict[Loc, str] = {}

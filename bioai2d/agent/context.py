@@ -70,16 +70,10 @@ def load_context_file(path: Path) -> SceneContext:
     """Read and validate a context YAML file; ConfigError with FILE:LINE per problem."""
     # The config loader's YAML reader keeps each value's line; reuse it so a
     # context file reports its mistakes exactly like a scene config does.
-    from ..config import load_yaml, pyd_problems
+    from ..config import pyd_problems, read_yaml_file
 
     file = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(Problem(file, 0, "no such context file")) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(Problem(file, 0, f"cannot read context file: {exc}")) from None
-    data, lines = load_yaml(text, file)
+    data, lines = read_yaml_file(path, "context")
     if not isinstance(data, dict):
         raise ConfigError(Problem(file, 1, "a context file must be a mapping (scenario, owner, robot, relationship, notes)"))
     try:

@@ -355,18 +355,11 @@ def profile_from_data(data: Any, *, file: str, lines: Any, base: Loc = (),
 
 def load_profile(path: str | Path) -> SensorProfile:
     """Read and validate a profile file; ConfigError with one FILE:LINE line per problem."""
-    from ..config import load_yaml
+    from ..config import read_yaml_file
 
     path = Path(path)
-    file = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(Problem(file, 0, "no such sensor profile")) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(Problem(file, 0, f"cannot read sensor profile: {exc}")) from None
-    data, lines = load_yaml(text, file)
-    return profile_from_data(data, file=file, lines=lines, base_dir=path.parent)
+    data, lines = read_yaml_file(path, "sensor profile")
+    return profile_from_data(data, file=str(path), lines=lines, base_dir=path.parent)
 
 
 @functools.lru_cache(maxsize=1)

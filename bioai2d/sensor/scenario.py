@@ -230,18 +230,11 @@ def scenario_from_data(data: Any, *, file: str, lines: Any, pad: tuple[float, fl
 
 def load_scenario(path: str | Path, pad: tuple[float, float] | None = None) -> Scenario:
     """Read and validate a scenario file (``pad``: check regions against this pad size)."""
-    from ..config import load_yaml
+    from ..config import read_yaml_file
 
     path = Path(path)
-    file = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(Problem(file, 0, "no such scenario file")) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(Problem(file, 0, f"cannot read scenario: {exc}")) from None
-    data, lines = load_yaml(text, file)
-    return scenario_from_data(data, file=file, lines=lines, pad=pad)
+    data, lines = read_yaml_file(path, "scenario")
+    return scenario_from_data(data, file=str(path), lines=lines, pad=pad)
 
 
 def check_against(sc: Scenario, pad: tuple[float, float], file: str = "") -> None:
