@@ -66,7 +66,6 @@ def _model_paths(args) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
 
     from .classify import dataset
     from .classify.evaluate import evaluate, marginal_confusions, table

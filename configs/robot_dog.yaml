@@ -2,13 +2,16 @@
 # response out, over the websocket (topics: touch, mood, action, status).
 #
 #   source -> filter -> spikes -> locator ----------------------------> ws (touch)
-#                                   (classifier) -> agent ------------> ws (mood, action)
+#               |
+#               +-> classifier -> agent ------------------------------> ws (mood, action)
 #
-# The classifier stage (issue 5: gesture + emotion from each touch episode)
-# is not built yet, so its node is left out and the agent's two inputs are
-# deliberately empty lists: the scene validates and runs (touch events flow),
-# and the agent answers as soon as the classifier is wired in:
-#     agent: {inputs: {gesture: classifier.gesture, emotion: classifier.emotion}}
+# The classifier (docs/classifier.md) finds the touch episodes in the
+# filtered samples (with the spike settings its model was trained with),
+# turns each 1 s window into a CWT image with the spike frequency and force
+# painted in, and runs the packaged ONNX model (trained on simulated data) off
+# the event loop; it runs only while a client subscribes to mood or action
+# (the agent is its only consumer). `--set classifier.model=my.onnx` for a
+# model of your own (`bioai2d train`).
 #
 # The agent's backend is the embedded `rules` (deterministic, no network).
 # For an LLM, any OpenAI-compatible server:
@@ -33,12 +36,17 @@ nodes:
     plugin: locator
     inputs: {spike: spikes.spike}
     params: {method: ratio}
+  classifier:
+    plugin: classifier
+    inputs: {samples: filter.filtered}
+    params:
+      model: null      # the packaged model; a path (relative to this file) for your own
+      threads: 1       # onnxruntime intra-op threads
   agent:
     plugin: agent
-    # Wire the classifier here (see above). The agent never holds the
-    # classifier up: its process() only decides, the LLM call runs on the
-    # agent's own task, and at most one request waits.
-    inputs: {gesture: [], emotion: []}
+    # The agent never holds the classifier up: its process() only decides,
+    # the LLM call runs on the agent's own task, and at most one request waits.
+    inputs: {gesture: classifier.gesture, emotion: classifier.emotion}
     params:
       backend: rules
       context_file: contexts/home_from_work.yaml

@@ -2,9 +2,14 @@
 
 A thin adapter over the kernels of :mod:`bioai2d.classify`:
 
-* :class:`~bioai2d.classify.episodes.EpisodeSegmenter` cuts episodes out of
-  the spike stream (start at a spike, end after a quiet gap) into 1 s windows
-  of the decimated channel sum, with the window's spikes and touches;
+* :class:`~bioai2d.classify.frontend.EpisodeFrontEnd` finds the spikes and
+  touches in the bandpassed samples (the ``spike_detector`` and ``locator``
+  kernels, with the settings the model was trained with) and cuts episodes
+  out of them (start at a spike, end after a quiet gap) into 1 s windows of
+  the decimated channel sum, with the window's spikes and touches. It does
+  so from the one ordered sample stream, not from the graph's spike and
+  touch edges, so that the verdicts are a function of the sample indices
+  alone, whatever the block size (frontend.py says why);
 * :class:`~bioai2d.classify.features.Featurizer` turns a window into the
   model's input (a CWT image with the spike frequency and the force painted in,
   or a waveform: whatever the model file says);
@@ -17,15 +22,14 @@ on the episode so far (same ``start``: the agent pairs them, and asks again
 only if a later window changes the emotion), with the marginal probabilities
 and the joint label (``stroke/positive``) of the 24-way output.
 
-Inputs: ``samples`` (the bandpassed blocks, ``filter.filtered``), ``spike``
-(``spikes.spike``) and ``touch`` (``locator.touch``, for the force). The
-model file (``model``; default: the one shipped in the package, trained on
+Input: ``samples``, the bandpassed blocks (``filter.filtered``). The model
+file (``model``; default: the one shipped in the package, trained on
 simulated data) is loaded and checked in ``prepare()``: a missing, non-ONNX or
 wrongly shaped file fails the load with a clear message, and a reload to such
-a file fails and keeps the running model. ``offload``: features and
-inference run in a worker thread, never on the event loop. Its only outputs
-are ``gesture`` and ``emotion``, so the runtime's demand pruning runs it only
-while something consumes them.
+a file fails and keeps the running model. ``offload``: detection, features
+and inference run in a worker thread, never on the event loop. Its only
+outputs are ``gesture`` and ``emotion``, so the runtime's demand pruning runs
+it only while something consumes them.
 """
 
 from __future__ import annotations
@@ -37,12 +41,15 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import Field
 
-from bioai2d.classify.episodes import EpisodeConfig, EpisodeEnd, EpisodeSegmenter, EpisodeState, Window
+from bioai2d.classify.episodes import EpisodeConfig, EpisodeEnd, Window
 from bioai2d.classify.features import Featurizer
+from bioai2d.classify.frontend import EpisodeFrontEnd, FrontEndState
 from bioai2d.classify.labels import VerdictAccumulator, marginals
-from bioai2d.classify.model import ClassifierModel, default_model_path, load_model
+from bioai2d.classify.model import ClassifierModel, ModelError, default_model_path, load_model
 from bioai2d.errors import InputError
-from bioai2d.messages import Emotion, Gesture, Message, SampleBlock, Spike, Touch
+from bioai2d.dsp.ratio import RatioMap
+from bioai2d.messages import Emotion, Gesture, Message, SampleBlock
+from bioai2d.sensor.film import film_for_profile
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
 
 
@@ -52,14 +59,14 @@ class ClassifierHandover:
 
     rate: float
     episodes: EpisodeConfig
-    state: EpisodeState
+    state: FrontEndState
     acc: dict[int, tuple[np.ndarray, int]]
     counters: dict[str, float]
 
 
 class Classifier(Transform):
     description: ClassVar[str] = "gesture (8) and emotion (3) of each touch episode: CWT features + ONNX model"
-    inputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock, "spike": Spike, "touch": Touch}
+    inputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock}
     outputs: ClassVar[dict[str, type[Message]]] = {"gesture": Gesture, "emotion": Emotion}
     offload: ClassVar[bool] = True
 
@@ -67,15 +74,15 @@ class Classifier(Transform):
         model: str | None = Field(None, description="ONNX model file (relative to the config); default: the packaged model, trained on simulated data")
         threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op CPU threads")
         gap_s: float | None = Field(None, gt=0, le=60, allow_inf_nan=False, description="quiet time that ends an episode (s); default: the model's")
-        lag_s: float | None = Field(None, gt=0, le=10, allow_inf_nan=False, description="how far the spike stream may trail the samples (s); default: the model's")
+        lag_s: float | None = Field(None, gt=0, le=10, allow_inf_nan=False, description="decide about a sample this long after it (s; > the detector's refractory time); default: the model's")
 
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
         self.model: ClassifierModel | None = None
-        self.seg: EpisodeSegmenter | None = None
+        self.seg: EpisodeFrontEnd | None = None
         self.featurizer: Featurizer | None = None
         self.acc: dict[int, VerdictAccumulator] = {}
-        self.counters: dict[str, float] = {"windows": 0, "episodes": 0, "verdicts": 0, "late": 0,
+        self.counters: dict[str, float] = {"windows": 0, "episodes": 0, "verdicts": 0, "late": 0, "spikes": 0,
                                            "feature_s": 0.0, "inference_s": 0.0}
 
     # ------------------------------------------------------------ lifecycle
@@ -85,6 +92,12 @@ class Classifier(Transform):
         # Raises ModelError (a UserError) for a missing / non-ONNX / wrongly shaped file:
         # at load that stops the daemon with the message, at a reload it keeps the old graph.
         self.model = load_model(path, threads=p.threads)
+        rate = getattr(getattr(self.ctx.profile, "adc", None), "rate", None)
+        if rate is not None and abs(float(rate) - self.model.rate) > 1e-9 * self.model.rate:
+            # caught here rather than at the first block: a model for another rate cannot work at all
+            raise ModelError.at(path, 0, f"classifier model: trained on {self.model.rate:g} Hz windows, but the "
+                                         f"scene's sensor samples at {float(rate):g} Hz; train one for it "
+                                         f"(bioai2d train, docs/classifier.md)")
         ep = self.model.episodes
         over = {k: v for k, v in (("gap_s", p.gap_s), ("lag_s", p.lag_s)) if v is not None}
         self.episodes = EpisodeConfig(**{**ep.to_dict(), **over}) if over else ep
@@ -95,30 +108,25 @@ class Classifier(Transform):
         if abs(rate - m.rate) > 1e-9 * m.rate:
             raise InputError(f"{self.ctx.node}: the model {m.path.name} was trained on {m.rate:g} Hz windows; "
                              f"the samples come at {rate:g} Hz")
-        self.seg = EpisodeSegmenter(self.episodes, rate)
-        if self.seg.window // self.seg.factor != m.window:
-            raise InputError(f"{self.ctx.node}: windows of {self.seg.window // self.seg.factor} samples, "
+        detector = m.meta.get("detector") or {}
+        self.seg = EpisodeFrontEnd(rate, self.episodes, detector, RatioMap.from_film(film_for_profile(self.ctx.profile)))
+        sg = self.seg.segmenter
+        if sg.window // sg.factor != m.window:
+            raise InputError(f"{self.ctx.node}: windows of {sg.window // sg.factor} samples, "
                              f"the model wants {m.window}")
-        self.featurizer = Featurizer(m.features, m.window, rate / self.seg.factor, self.episodes.window_s)
+        self.featurizer = Featurizer(m.features, m.window, rate / sg.factor, self.episodes.window_s)
 
     # ------------------------------------------------------------ messages
     def process(self, port: str, msg: Message) -> Emitted:
-        if isinstance(msg, SampleBlock):
-            if self.seg is None:
-                self._start(float(msg.rate))
-            elif msg.rate != self.seg.rate:
-                raise InputError(f"{self.ctx.node}: sample rate changed from {self.seg.rate:g} to {msg.rate:g} Hz")
-            return self._verdicts(self.seg.samples(msg.index, msg.data))
+        if not isinstance(msg, SampleBlock):
+            raise InputError(f"{self.ctx.node}: expected a SampleBlock on {port!r}, got {type(msg).__name__}")
+        if msg.data.ndim != 2 or msg.data.shape[1] != 4:
+            raise InputError(f"{self.ctx.node}: the classifier needs the 4 electrode channels, got {msg.data.shape}")
         if self.seg is None:
-            if isinstance(msg, (Spike, Touch)):
-                self._start(float(msg.rate))
-            else:
-                raise InputError(f"{self.ctx.node}: unexpected {type(msg).__name__} on {port!r}")
-        if isinstance(msg, Spike):
-            return self._verdicts(self.seg.spike(msg.index))
-        if isinstance(msg, Touch):
-            return self._verdicts(self.seg.touch(msg.index, msg.force))
-        raise InputError(f"{self.ctx.node}: unexpected {type(msg).__name__} on {port!r}")
+            self._start(float(msg.rate))
+        elif msg.rate != self.seg.rate:
+            raise InputError(f"{self.ctx.node}: sample rate changed from {self.seg.rate:g} to {msg.rate:g} Hz")
+        return self._verdicts(self.seg.step(msg.index, msg.data))
 
     def flush(self) -> Emitted:
         return self._verdicts(self.seg.flush()) if self.seg is not None else []
@@ -141,7 +149,7 @@ class Classifier(Transform):
             self.counters["windows"] += 1
             p = self.acc.setdefault(it.episode, VerdictAccumulator(joint.size)).add(joint)
             out.extend(self._messages(it, p))
-        self.counters["late"] = seg.state.late if seg is not None else 0
+        self.counters["late"] = seg.segmenter.state.late if seg is not None else 0
         return out
 
     def _messages(self, w: Window, p: np.ndarray) -> list[tuple[str, Message]]:
@@ -159,6 +167,7 @@ class Classifier(Transform):
         c = self.counters
         n = max(c["windows"], 1)
         return {"windows": c["windows"], "episodes": c["episodes"], "late_spikes": c["late"],
+                "spikes": self.seg.spikes if self.seg is not None else 0,
                 "feature_ms": 1e3 * c["feature_s"] / n, "inference_ms": 1e3 * c["inference_s"] / n}
 
     # ------------------------------------------------------------ hot-swap

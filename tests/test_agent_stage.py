@@ -51,8 +51,9 @@ async def run_cues(tmp_path, params: dict, cues: list[tuple], name: str = "g") -
 def test_robot_dog_scene_validates(capsys):
     assert main(["validate", str(REPO / "configs" / "robot_dog.yaml")]) == 0
     cfg = load_config(REPO / "configs" / "robot_dog.yaml")
-    assert {"source", "filter", "spikes", "locator", "agent", "ws"} == set(cfg.nodes)
-    assert "classifier" not in cfg.nodes  # left out until issue 5 exists (see the config's comment)
+    assert {"source", "filter", "spikes", "locator", "classifier", "agent", "ws"} == set(cfg.nodes)
+    # the agent's verdicts come from the classifier (issue 5)
+    assert {(e.src, e.topic) for e in cfg.edges if e.dst == "agent"} == {("classifier", "gesture"), ("classifier", "emotion")}
     spec = cfg.nodes["agent"]
     # the context file loads relative to the config, at build
     stage = AffectiveAgent(spec.params, StageContext(node="agent", config_dir=cfg.config_dir))
@@ -133,6 +134,6 @@ async def test_an_agent_nobody_listens_to_is_never_called(tmp_path):
     assert rt.nodes["agent"].stats.calls == 0 and rt.nodes["agent"].stage.counters["cues"] == 0
 
 
-def test_scene_text_mentions_the_missing_classifier():
+def test_scene_wires_the_classifier_into_the_agent():
     text = (REPO / "configs" / "robot_dog.yaml").read_text()
-    assert "classifier" in text and "inputs: {gesture: [], emotion: []}" in textwrap.dedent(text)
+    assert "inputs: {gesture: classifier.gesture, emotion: classifier.emotion}" in textwrap.dedent(text)

@@ -1,9 +1,10 @@
 """Labelled windows for training and evaluation: from the simulator, or from a user's own recordings.
 
-Both go through :func:`windows_from_signal`, which runs the same kernels as
-the daemon's graph - bandpass (50-600 Hz), spike detector, ratio locator,
-episode segmenter - over a whole recording, so a model sees at training time
-exactly the windows the ``classifier`` stage will cut live. A window is
+Both go through :func:`windows_from_signal`: the bandpass (50-600 Hz) and the
+stage's own front end (:class:`~bioai2d.classify.frontend.EpisodeFrontEnd`:
+spike detector, ratio locator, episode segmenter) over a whole recording, so
+a model sees at training time exactly the windows the ``classifier`` stage
+cuts live. A window is
 labelled with the gesture span that holds all its spikes (windows across
 two spans, or in a rest, are left out).
 
@@ -35,13 +36,11 @@ import numpy as np
 
 from ..errors import InputError, UserError
 from ..sensor.gestures import EMOTIONS, GESTURES
-from .episodes import EpisodeConfig, EpisodeEnd, EpisodeSegmenter, Window
+from .episodes import EpisodeConfig, Window
 
 #: The spike detector settings the windows are cut with (those of configs/demo.yaml:
 #: the pad's pulses are mV-sized on ~10 uV of noise). A model records them.
 DETECTOR = {"threshold": 5.0, "refractory_ms": 5.0, "floor": 2.0e-5}
-#: The locator's placeholder force gain (N per V of the amplitude sum), as plugins/locator.py.
-FORCE_PER_VOLT = 2.0
 
 
 @dataclass
@@ -144,35 +143,19 @@ def _index(names: list[str], n: str) -> int:
 # ------------------------------------------------------------------ windows
 
 
-def detect(samples: np.ndarray, rate: float, detector: dict | None = None, profile=None):
-    """Bandpass, spikes and touches over a whole recording: (filtered, spike indices, touches (n, 2))."""
+def windows(samples: np.ndarray, rate: float, config: EpisodeConfig, detector: dict | None = None,
+            profile=None) -> list[Window]:
+    """Bandpass a whole recording and cut its windows with the stage's own front end."""
     from ..dsp.bandpass import BandpassFilter
-    from ..dsp.ratio import RatioMap, locate_one
-    from ..dsp.spikes import DetectorConfig, SpikeDetector
+    from ..dsp.ratio import RatioMap
     from ..sensor.film import film_for_profile
     from ..sensor.profile import default_profile
+    from .frontend import EpisodeFrontEnd
 
     filtered = BandpassFilter(rate, 50.0, 600.0, 4).process(samples)
-    det = SpikeDetector(DetectorConfig.from_ms(rate, **(detector or DETECTOR)), channels=samples.shape[1])
-    events = det.step(0, filtered) + det.flush()
-    rmap = RatioMap.from_film(film_for_profile(profile or default_profile()))
-    touches = []
-    for e in events:
-        loc = locate_one(e.amplitudes, e.noise / 2.0, rmap, FORCE_PER_VOLT)
-        if loc.ok:
-            touches.append((e.index, loc.force))
-    return filtered, np.array([e.index for e in events], dtype=np.int64), np.array(touches).reshape(-1, 2)
-
-
-def segment(filtered: np.ndarray, rate: float, spikes: np.ndarray, touches: np.ndarray,
-            config: EpisodeConfig) -> list[Window]:
-    """The episode segmenter over a whole recording (what the stage does block by block)."""
-    seg = EpisodeSegmenter(config, rate)
-    for s in spikes:
-        seg.spike(int(s))
-    for i, f in touches:
-        seg.touch(int(i), float(f))
-    items = seg.samples(0, filtered) + seg.flush()
+    fe = EpisodeFrontEnd(rate, config, detector or DETECTOR, RatioMap.from_film(film_for_profile(profile or default_profile())),
+                         channels=samples.shape[1])
+    items = fe.step(0, filtered) + fe.flush()
     return [w for w in items if isinstance(w, Window)]
 
 
@@ -180,8 +163,7 @@ def windows_from_signal(samples: np.ndarray, rate: float, labels: list[dict[str,
                         participant_default: str = "user", detector: dict | None = None, profile=None,
                         source: str = "") -> WindowSet:
     """Labelled windows of one recording; ``labels``: rows with t_start, t_end, gesture, emotion[, participant]."""
-    filtered, spikes, touches = detect(samples, rate, detector, profile)
-    wins = segment(filtered, rate, spikes, touches, config)
+    wins = windows(samples, rate, config, detector, profile)
     spans = []
     for j, row in enumerate(labels):
         g, e = str(row["gesture"]), str(row["emotion"])

@@ -32,7 +32,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.signal as sig
 
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
 
 #: Edge of the band that must pass untouched (Hz).
 BAND_HIGH = 600.0
@@ -84,6 +84,7 @@ class Decimator:
         self.factor = int(factor)
         self.taps = design(self.rate, self.factor)
         self.half = (self.taps.size - 1) // 2
+        self._rev = self.taps[::-1].copy()  # (symmetric, but the dot product is written as a convolution)
         self.state = state if state is not None else DecimatorState()
 
     def step(self, index: int, x: np.ndarray) -> tuple[int, np.ndarray]:
@@ -95,7 +96,7 @@ class Decimator:
             st.tail = np.zeros(2 * h)
             st.next_out = -(-int(index) // M)  # the first output at or after the stream's start
         if index < st.next_index:
-            raise ConfigError(f"decimator: block at {index} before the end of the previous one ({st.next_index})")
+            raise InputError(f"decimator: block at {index} before the end of the previous one ({st.next_index})")
         if index > st.next_index:
             # a serial gap: the missing samples count as zeros (at most the FIR's span matters)
             missing = int(index - st.next_index)
@@ -114,14 +115,10 @@ class Decimator:
         if last >= j0:
             pos = np.arange(j0, last + 1) * M - h - base
             win = np.lib.stride_tricks.sliding_window_view(xx, 2 * h + 1)[pos]
-            y = win @ h_rev(self.taps)
+            y = win @ self._rev
             st.next_out = last + 1
         else:
             y = np.zeros(0)
         st.tail = xx[xx.size - 2 * h:] if h else np.zeros(0)
         st.next_index = end
         return j0, y
-
-
-def h_rev(taps: np.ndarray) -> np.ndarray:
-    return taps[::-1]

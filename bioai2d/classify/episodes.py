@@ -15,10 +15,12 @@ touches' forces inside it.
 Time is the sample index, and the output is a function of the indices only,
 never of how the stream was cut into blocks, nor of how the three input
 streams interleave - under one assumption: a spike (or touch) of sample ``i``
-arrives before the samples reach ``i + lag``. The spike detector emits a pulse
-``refractory`` (5 ms) after its last sample and the locator at once, so a
-``lag`` of 0.25 s leaves a wide margin; the kernel decides about index ``i``
-only once samples up to ``i + lag`` are in (its *frontier*). A spike that
+arrives before a block that starts after ``i + lag``. The spike detector emits
+a pulse ``refractory`` (5 ms) after its last sample, at the end of the block
+that holds it (and the locator at once), so the kernel decides about index
+``i`` only once a block starting beyond ``i + lag`` is in (its *frontier*
+trails the start of the latest block, so any block length is fine); a lag of
+0.25 s leaves a wide margin for the stages' scheduling. A spike that
 arrives later than that anyway is still used (for the windows not yet
 emitted) and counted as ``late``. At end of stream (:meth:`flush`) the
 frontier jumps to the end.
@@ -143,8 +145,6 @@ class EpisodeSegmenter:
         self.dec = Decimator(self.rate, M)
         # inputs the decimator has not turned into outputs yet come on top of the lag
         self.lag = max(1, int(round(config.lag_s * self.rate))) + self.dec.half
-        # decimated samples kept: what a window due at the frontier may still need
-        self.keep = (self.window + self.lag + 2 * self.hop + self.lead) // M + 2
         self.state = state if state is not None else EpisodeState()
         self.dec.state = self.state.dec
 
@@ -171,15 +171,13 @@ class EpisodeSegmenter:
         s = x[:, 0].copy()
         for c in range(1, x.shape[1]):  # left to right: the same sum whatever the block
             s += x[:, c]
-        # In pieces of at most a hop: the buffer holds what a window due now may
-        # need, so a long block must not push samples through before its windows went.
-        out: list = []
-        for a in range(0, s.size, self.hop):
-            b = min(s.size, a + self.hop)
-            j0, y = self.dec.step(index + a, s[a:b])
-            self._append(j0, y)
-            st.next_index = index + b
-            out.extend(self._advance(st.next_index - self.lag))
+        j0, y = self.dec.step(index, s)
+        self._append(j0, y)
+        st.next_index = index + x.shape[0]
+        # The frontier trails the *start* of this block: the spikes of this very
+        # block come from the detector after it, whatever the block's length.
+        out = self._advance(index - self.lag)
+        self._trim()
         return out
 
     def spike(self, index: int) -> list:
@@ -220,8 +218,15 @@ class EpisodeSegmenter:
             if j0 > expect:  # should not happen (the decimator fills gaps), but stay aligned
                 y = np.concatenate([np.zeros(j0 - expect), y])
             st.buf = np.concatenate([st.buf, y])
-        if st.buf.size > self.keep:
-            cut = st.buf.size - self.keep
+
+    def _trim(self) -> None:
+        """Forget decimated samples that no window due after the frontier can need."""
+        st = self.state
+        if st.frontier is None:
+            return
+        first = (st.frontier - self.window - self.lead - self.hop) // self.factor - 1
+        cut = min(max(0, first - st.buf_j0), st.buf.size)
+        if cut:
             st.buf = st.buf[cut:].copy()
             st.buf_j0 += cut
 

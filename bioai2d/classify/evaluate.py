@@ -114,15 +114,15 @@ def evaluate(model, ws: WindowSet, name: str = "") -> Report:
 
 def table(reports: list[Report]) -> str:
     """The analogue of Supp. Table 4 (per level: gesture / emotion / joint accuracy in %)."""
-    head = ("| model | features | window: gesture / emotion / joint | episode: gesture / emotion / joint | "
+    head = ("| name | model | features | window: gesture / emotion / joint | episode: gesture / emotion / joint | "
             "trial: gesture / emotion / joint | features ms | inference ms | total ms | size KB |")
-    rows = [head, "|" + "---|" * 10]
+    rows = [head, "|" + "---|" * 11]
 
     def f(s: Scores) -> str:
         return f"{100 * s.gesture:.2f} / {100 * s.emotion:.2f} / {100 * s.joint:.2f}"
 
     for r in reports:
-        rows.append(f"| {r.model} | {r.features} | {f(r.window)} | {f(r.episode)} | {f(r.trial)} | "
+        rows.append(f"| {r.name} | {r.model} | {r.features} | {f(r.window)} | {f(r.episode)} | {f(r.trial)} | "
                     f"{r.feat_ms:.3f} | {r.infer_ms:.3f} | {r.feat_ms + r.infer_ms:.3f} | {r.size_kb:.0f} |")
     return "\n".join(rows)
 

@@ -23,7 +23,6 @@ model and what it needs cannot drift apart.
 from __future__ import annotations
 
 import json
-import math
 import time
 from typing import Any, Callable
 
@@ -206,9 +205,16 @@ def export_onnx(model, input_shape: tuple[int, ...], path, metadata: dict[str, A
 
     net = WithSoftmax(model).eval()
     dummy = torch.zeros((1, *input_shape), dtype=torch.float32)
-    torch.onnx.export(net, (dummy,), str(path), input_names=["input"], output_names=["probs"],
-                      dynamic_axes={"input": {0: "batch"}, "probs": {0: "batch"}}, opset_version=17,
-                      dynamo=False)
+    import warnings
+
+    with warnings.catch_warnings():
+        # The TorchScript exporter (dynamo=False) needs neither onnxscript nor a
+        # torch.export-able model, and handles the LSTM; its deprecation and
+        # tracer notes are about features these fixed-shape networks do not use.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, (dummy,), str(path), input_names=["input"], output_names=["probs"],
+                          dynamic_axes={"input": {0: "batch"}, "probs": {0: "batch"}}, opset_version=17,
+                          dynamo=False)
     m = onnx.load(str(path))
     del m.metadata_props[:]
     entry = m.metadata_props.add()

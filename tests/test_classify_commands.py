@@ -1,0 +1,98 @@
+"""``bioai2d train`` / ``bioai2d eval`` and the user's own labelled recordings (no torch needed)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from bioai2d.classify.dataset import from_recordings, read_labels
+from bioai2d.classify.episodes import EpisodeConfig
+from bioai2d.cli import main
+from bioai2d.errors import InputError
+
+SCENARIO = """
+version: 1
+name: mine
+seed: 3
+participants: {count: 1, seed: 55}
+session:
+  - rest: 1.0
+  - {gesture: stroke, emotion: positive, duration: 4}
+  - rest: 2.5
+  - {gesture: knock, emotion: negative, duration: 4}
+  - rest: 2.5
+  - {gesture: tickle, emotion: neutral, duration: 4}
+  - rest: 1.0
+"""
+
+
+@pytest.fixture
+def recording(tmp_path):
+    sc = tmp_path / "sc.yaml"
+    sc.write_text(SCENARIO)
+    rec = tmp_path / "rec.csv"
+    assert main(["simulate", "--scenario", str(sc), "--out", str(rec)]) == 0
+    return rec
+
+
+def test_train_without_torch_says_how_to_install_it(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError
+    assert main(["train", "--out", str(tmp_path / "m.onnx")]) == 2
+    err = capsys.readouterr().err
+    assert "pip install torch==2.13.0" in err and "CPU" in err
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_user_recording_with_its_labels_gives_labelled_windows(recording, tmp_path):
+    labels = tmp_path / "labels.csv"
+    labels.write_text("# my session\nt_start,t_end,gesture,emotion,participant\n1.0,5.0,stroke,positive,me\n"
+                      "7.5,11.5,knock,negative,me\n")
+    ws = from_recordings([(recording, labels)], EpisodeConfig())
+    assert len(ws) > 4 and ws.participants == ["me"]
+    assert set(ws.gesture.tolist()) == {2, 7} and set(ws.emotion.tolist()) == {0, 2}  # stroke/positive, knock/negative
+    # every window lies in its labelled span
+    t = ws.start / ws.rate
+    assert np.all(((t > 0.5) & (t < 5.0)) | ((t > 7.0) & (t < 11.5)))
+    # without --labels the simulator's sidecar REC.gestures.csv is used: all three gestures
+    ws2 = from_recordings([(recording, None)], EpisodeConfig())
+    assert set(ws2.gesture.tolist()) == {2, 7, 5}
+
+
+@pytest.mark.parametrize("text, msg", [
+    ("t_start,t_end,gesture\n0,1,stroke\n", "lacks emotion"),
+    ("t_start,t_end,gesture,emotion\n2,1,stroke,positive\n", "t_start < t_end"),
+    ("t_start,t_end,gesture,emotion\nx,1,stroke,positive\n", "must be numbers"),
+    ("", "empty labels file"),
+])
+def test_bad_labels_files(tmp_path, text, msg):
+    p = tmp_path / "l.csv"
+    p.write_text(text)
+    with pytest.raises(InputError, match=msg):
+        read_labels(p)
+
+
+def test_unknown_label_names_the_line(recording, tmp_path):
+    p = tmp_path / "l.csv"
+    p.write_text("t_start,t_end,gesture,emotion\n1,5,stroke,positive\n7.5,11.5,hug,negative\n")
+    with pytest.raises(InputError, match=r"l.csv:3: unknown label hug/negative"):
+        from_recordings([(recording, p)], EpisodeConfig())
+
+
+def test_eval_prints_the_table_and_writes_confusion_pngs(recording, tmp_path, capsys):
+    out = tmp_path / "png"
+    res = tmp_path / "r.json"
+    assert main(["eval", "--recording", str(recording), "--png", str(out), "--json", str(res)]) == 0
+    text = capsys.readouterr().out
+    assert "| default | resnet |" in text and "inference ms" in text
+    for name in ("default_joint.png", "default_gesture.png", "default_emotion.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 500
+    r = json.loads(res.read_text())[0]
+    cm = np.array(r["confusion_joint"])
+    assert cm.shape == (24, 24) and cm.sum() == r["episode"]["n"] > 0
+    # only the three labelled rows have episodes
+    assert set(np.flatnonzero(cm.sum(1)).tolist()) <= {2 * 3 + 0, 7 * 3 + 2, 5 * 3 + 1}
+    assert 0 < r["feature_ms"] and 0 < r["inference_ms"]
