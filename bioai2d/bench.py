@@ -10,6 +10,9 @@ Sub-benchmarks:
 * ``serial``: the ``serial`` source at 4 channels × 10 kHz over a pty fed by
   ``bioai2d emulate-device``: frames/s, lost frames, parse CPU share
   (see :mod:`bioai2d.serialbench`).
+* ``locate``: every locator method against the Cramér–Rao bound over the pad
+  at several SNRs, uniform and calibrated non-uniform films, pulses combined
+  by the tracker, and a PNG of the error map (see :mod:`bioai2d.locate.bench`).
 
 Ratios are what to compare: the machines are shared and noisy, so each
 figure is the best of a few repeats taken in the same run.
@@ -214,7 +217,21 @@ def main(argv: list[str]) -> int:
     p.add_argument("--poll", type=float, default=0.005, help="the stage's read batching pause (s)")
     p.add_argument("--format", type=int, choices=(2, 3, 4), default=None, dest="fmt",
                    help="bytes per value in the frames (default: the sensor profile's ADC)")
+    p = sub.add_parser("locate", help="locator methods vs the Cramer-Rao bound: RMSE, pixels, us per spike")
+    p.add_argument("--snr", default="30,100,300,1000,3000", help="comma-separated SNRs (sum of amplitudes / sigma)")
+    p.add_argument("--tables", default="32,64,128,256", help="isoline table resolutions")
+    p.add_argument("--grid", type=int, default=12, help="positions per axis")
+    p.add_argument("--trials", type=int, default=200, help="pulses per position")
+    p.add_argument("--png", default="locate_error.png", help="error map to write ('' for none)")
+    p.add_argument("--sections", default="uniform,nonuniform,combined,e2e")
+    p.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
+    if a.which == "locate":
+        from .locate.bench import bench_locate
+
+        bench_locate(tuple(float(v) for v in a.snr.split(",")), tuple(int(v) for v in a.tables.split(",")),
+                     a.grid, a.trials, a.png or None, a.seed, a.sections)
+        return 0
     if a.which == "serial":
         from .serialbench import bench_serial
 

@@ -40,6 +40,7 @@ COMMANDS: dict[str, str] = {
     "emulate-device": "bioai2d.emulate",
     "simulate": "bioai2d.simulate_cmd",
     "agent": "bioai2d.agent.command",
+    "calibrate": "bioai2d.calibrate_cmd",
     "train": "bioai2d.train_cmd",
     "eval": "bioai2d.eval_cmd",
 }

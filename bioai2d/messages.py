@@ -80,18 +80,34 @@ class Spike(Message):
     """One valid pulse: coincident on the four channels, at sample ``index`` (its peak).
 
     ``amplitudes`` are the four channel amplitudes in volts (channel k = electrode
-    E(k+1)); ``snr`` is the sum of amplitudes over the noise of the sum.
+    E(k+1)): by default the matched-filter estimate over the whole pulse
+    (bioai2d.dsp.spikes), in the units of the peak; ``snr`` is the sum at the
+    peak sample over the noise of the sum (the detection statistic), ``noise``
+    that noise (V). ``peak`` holds the channel values at the peak sample,
+    ``channel_noise`` the noise sigma of each of ``amplitudes`` (V), and
+    ``pulse_snr`` = |sum of amplitudes| / RMS of ``channel_noise``, the SNR that
+    sets the position accuracy; ``misfit`` the matched filter's reduced chi^2
+    (below ~1 for one pulse, far above for pulses of two places overlapping in
+    time). The last four are empty/0 when unknown.
     """
 
     topic: ClassVar[str] = "spike"
     amplitudes: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     snr: float = 0.0
     noise: float = 0.0
+    peak: tuple[float, ...] = ()
+    channel_noise: tuple[float, ...] = ()
+    pulse_snr: float = 0.0
+    misfit: float = 0.0
 
     def payload(self) -> dict[str, Any]:
         return {
             "amplitudes": [_finite(a) for a in self.amplitudes],
             "snr": _finite(self.snr),
+            "peak": [_finite(a) for a in self.peak],
+            "channel_noise": [_finite(a) for a in self.channel_noise],
+            "pulse_snr": _finite(self.pulse_snr),
+            "misfit": _finite(self.misfit),
         }
 
 
@@ -101,6 +117,12 @@ class Touch(Message):
 
     ``flags`` names anything that makes the estimate doubtful (clipped onto the
     pad edge, low SNR, ...); an empty tuple means a clean estimate.
+
+    ``sigma`` is the RMS of the two axes' standard errors; ``sigma_x``,
+    ``sigma_y`` and ``cov_xy`` (mm^2) give the full 2x2 covariance of the
+    estimate (bioai2d.locate). ``amplitude`` is the pulse's amplitude (the sum
+    of the four channels, V), the quantity ``force`` is calibrated from;
+    ``method`` the locator method that made the estimate.
     """
 
     topic: ClassVar[str] = "touch"
@@ -110,6 +132,11 @@ class Touch(Message):
     sigma: float = 0.0
     snr: float = 0.0
     flags: tuple[str, ...] = ()
+    sigma_x: float = 0.0
+    sigma_y: float = 0.0
+    cov_xy: float = 0.0
+    amplitude: float = 0.0
+    method: str = ""
 
     def payload(self) -> dict[str, Any]:
         return {
@@ -119,7 +146,65 @@ class Touch(Message):
             "sigma": _finite(self.sigma),
             "snr": _finite(self.snr),
             "flags": list(self.flags),
+            "sigma_x": _finite(self.sigma_x),
+            "sigma_y": _finite(self.sigma_y),
+            "cov_xy": _finite(self.cov_xy),
+            "amplitude": _finite(self.amplitude),
+            "method": self.method,
         }
+
+
+@dataclass(frozen=True, slots=True)
+class Track(Message):
+    """One finger's track (bioai2d.locate.tracker), published at each of its touches.
+
+    ``id`` is stable for the finger's contact (1, 2, ... in order of
+    confirmation); ``x, y`` (mm) the filtered position, ``vx, vy, speed`` (mm/s)
+    from the positions, ``rate`` the track's pulse rate (1/s) and ``rate_speed``
+    the speed that rate means on the inverted U (0 while unknown); ``n`` the
+    touches so far, ``sigma`` (mm) the position's uncertainty. ``ended``: the
+    last event of the track, at the index its quiet gap expired. ``held``: the
+    finger is still; the position is the mean of its touches since it stopped.
+    """
+
+    topic: ClassVar[str] = "track"
+    id: int = 0
+    x: float = 0.0
+    y: float = 0.0
+    vx: float = 0.0
+    vy: float = 0.0
+    speed: float = 0.0
+    rate_speed: float = 0.0
+    pulse_rate: float = 0.0
+    n: int = 0
+    sigma: float = 0.0
+    ended: bool = False
+    held: bool = False
+
+    def payload(self) -> dict[str, Any]:
+        return {"id": self.id, "x": _finite(self.x), "y": _finite(self.y), "vx": _finite(self.vx),
+                "vy": _finite(self.vy), "speed": _finite(self.speed), "rate_speed": _finite(self.rate_speed),
+                "rate": _finite(self.pulse_rate), "n": self.n, "sigma": _finite(self.sigma), "ended": self.ended,
+                "held": self.held}
+
+
+@dataclass(frozen=True, slots=True)
+class Swipe(Message):
+    """A swipe of track ``id`` (Supp. Fig. 21): ``direction`` is right (+x, towards
+    E2), left, up (+y, towards E4) or down; ``dx, dy`` (mm) its travel since
+    ``start`` (a sample index), ``speed`` its mean speed (mm/s)."""
+
+    topic: ClassVar[str] = "swipe"
+    id: int = 0
+    direction: str = ""
+    dx: float = 0.0
+    dy: float = 0.0
+    speed: float = 0.0
+    start: int = 0
+
+    def payload(self) -> dict[str, Any]:
+        return {"id": self.id, "direction": self.direction, "dx": _finite(self.dx), "dy": _finite(self.dy),
+                "speed": _finite(self.speed), "t_start": self.start / self.rate}
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,7 +4,7 @@
 # through the eight gestures, a two-finger stroke among them) on the scene's
 # sensor profile (the packaged default: no `sensor:` key), in real time and in
 # a loop, each pass a fresh take. Clients connect to ws://127.0.0.1:8765 and
-# subscribe to touch, spike, neuron or status events.
+# subscribe to touch, track, swipe, spike, neuron or status events.
 nodes:
   source:
     plugin: simulator
@@ -26,7 +26,10 @@ nodes:
   locator:
     plugin: locator
     inputs: {spike: spikes.spike}
-    params: {method: ratio}
+    params: {method: ml}
+  tracker:
+    plugin: tracker
+    inputs: {touch: locator.touch}
   lif:
     # Supp. Note 2's leaky integrate-and-fire neuron on the pad's current (runs
     # only while a client subscribes to `neuron`).
@@ -35,5 +38,5 @@ nodes:
   ws:
     plugin: websocket
     inputs:
-      events: [locator.touch, spikes.spike, lif.neuron]
+      events: [locator.touch, tracker.track, tracker.swipe, spikes.spike, lif.neuron]
     params: {host: 127.0.0.1, port: 8765}

@@ -1,5 +1,5 @@
-# The touchpad scene: publishes touch events only (no spikes, no classifier),
-# so everything a touchpad does not need is never computed.
+# The touchpad scene: publishes touch, swipe and track events (no spikes, no
+# classifier), so everything a touchpad does not need is never computed.
 # Live it reads the replay below; `bioai2d process configs/touchpad.yaml
 # --input REC --out EVENTS.jsonl` runs the same graph over any recording.
 nodes:
@@ -22,9 +22,16 @@ nodes:
   locator:
     plugin: locator
     inputs: {spike: spikes.spike}
-    params: {method: ratio}
+    # maximum likelihood on the profile's film model (bioai2d.locate); a pad whose
+    # film is not the profile's (a drop-cast one) takes a calibration from
+    # `bioai2d calibrate`: --set locator.calibration=CAL
+    params: {method: ml}
+  tracker:
+    # finger tracks (stable ids, speed) and swipes left/right/up/down (Supp. Fig. 21)
+    plugin: tracker
+    inputs: {touch: locator.touch}
   ws:
     plugin: websocket
     inputs:
-      events: [locator.touch]
+      events: [locator.touch, tracker.swipe, tracker.track]
     params: {host: 127.0.0.1, port: 8765}

@@ -1,36 +1,64 @@
-"""Locator stage: one Spike -> one Touch (position mm, force N, sigma mm).
+"""Locator stage: one Spike -> one Touch (position mm, covariance mm^2, force N).
 
-``method = "ratio"``: the seed's voltage ratios (eq. 22-23), each mapped onto
-its axis through the film model's ratio along the centre line (see
-:mod:`bioai2d.dsp.ratio` for what that gets wrong: it distorts towards the
-corners). A later issue adds the isoline and learned methods.
+A thin adapter over :class:`bioai2d.locate.methods.TouchLocator` (the methods,
+their screening and flags are documented there): ``method`` is one of
+``ratio`` (eq. 22-23), ``ratio_approx`` (eq. 24-25), ``ratio3`` (Supp. Fig. 12's
+third formula), ``isoline`` (the ratio map inverted through a table of
+``table x table`` nodes) and ``ml`` (maximum likelihood, the default). The
+forward model is the scene's sensor profile's film (``ctx.profile``), or the
+film given here by ``width`` ... ``nodes``, corrected by ``calibration`` (a file
+written by ``bioai2d calibrate``; relative to the config's folder, else to the
+working directory) when one is given.
 
-Spikes whose amplitudes give no position (zero / non-finite / sign-mixed sum)
-produce no touch and are counted by reason (:attr:`Locator.counters`); a
-position that maps off the pad is clipped onto it and flagged ``off_pad``.
+Each spike's amplitudes are weighed by their own noise (``Spike.channel_noise``,
+from the detector's matched filter; else half the sum's noise per channel).
+Force: ``force_per_volt`` times |amplitude| if set, else the calibration's
+force curve, else the profile's (:mod:`bioai2d.locate.force`).
+
+Spikes that give no position are dropped and counted by reason
+(:attr:`Locator.counters`: non_finite, too_small, sign_mixed, saturated); the
+flags of emitted touches are counted too (off_pad, near_electrode, poor_fit,
+overlap).
 """
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from pydantic import Field
 
-from bioai2d.dsp.ratio import OK, REASONS, RatioMap, locate_one
-from bioai2d.errors import InputError
+from bioai2d.errors import ConfigError, InputError, Problem
+from bioai2d.locate.calibration import Calibration
+from bioai2d.locate.force import ForceCurve, profile_curve
+from bioai2d.locate.methods import FLAGS, OK, REASONS, TouchLocator
+from bioai2d.locate.model import model_for_film
 from bioai2d.messages import Message, Spike, Touch
 from bioai2d.sensor.film import DEFAULT_R_EX, DEFAULT_SHEET_RESISTANCE, film_for_profile, get_film
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
 
+_CURVES: dict[str, ForceCurve] = {}
+
+
+def _profile_force(profile) -> ForceCurve:
+    key = profile.model_dump_json()
+    c = _CURVES.get(key)
+    if c is None:
+        c = _CURVES[key] = profile_curve(profile)
+    return c
+
 
 class Locator(Transform):
-    description: ClassVar[str] = "touch position, force and uncertainty from a spike's four amplitudes"
+    description: ClassVar[str] = "touch position, covariance and force from a spike's four amplitudes"
     inputs: ClassVar[dict[str, type[Message]]] = {"spike": Spike}
     outputs: ClassVar[dict[str, type[Message]]] = {"touch": Touch}
 
     class Params(StageParams):
-        method: Literal["ratio"] = Field("ratio", description="ratio: eq. 22-23, each ratio mapped through the film model's centre-line curve")
+        method: Literal["ratio", "ratio_approx", "ratio3", "isoline", "ml"] = Field(
+            "ml", description="ratio | ratio_approx | ratio3 (per-axis maps) | isoline (table) | ml (max. likelihood)")
+        table: int = Field(128, ge=8, le=1024, description="isoline table nodes per ratio axis (isoline, ml's start)")
+        calibration: str | None = Field(None, description="calibration file from `bioai2d calibrate`")
         width: float = Field(
             100.0, gt=0, le=10000, allow_inf_nan=False, description="pad width, E3 -> E2 (mm)"
         )
@@ -47,12 +75,23 @@ class Locator(Transform):
             DEFAULT_R_EX, gt=0, allow_inf_nan=False, description="ADC input resistance per electrode (ohm)"
         )
         nodes: int = Field(101, ge=3, le=1001, description="film model grid nodes per axis")
-        force_per_volt: float = Field(
-            2.0,
-            ge=0,
-            allow_inf_nan=False,
-            description="N per V of the amplitude sum: a placeholder until force calibration exists",
+        force_per_volt: float | None = Field(
+            None, ge=0, allow_inf_nan=False,
+            description="N per V of |amplitude| (linear); default: the calibration's or the profile's force curve",
         )
+        saturation: float | Literal["auto", "off"] = Field(
+            "auto", description="|amplitude| (V) at which a channel is railed; auto: 90% of the ADC's half range")
+        min_snr: float = Field(3.0, ge=0, allow_inf_nan=False,
+                               description="a pulse's sum must exceed this many of its own noise sigma")
+        chi2_max: float = Field(25.0, gt=0, allow_inf_nan=False,
+                                description="ml: chi^2 above this flags poor_fit (1 degree of freedom)")
+        off_k: float = Field(
+            3.0, gt=0, allow_inf_nan=False,
+            description="isoline/ml: off_pad when the ratios are this many sigma outside the pad's image")
+        misfit_max: float = Field(3.0, gt=0, allow_inf_nan=False,
+                                  description="flag `overlap` when the spike's matched-filter misfit exceeds this")
+
+    params: Params
 
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
@@ -60,39 +99,92 @@ class Locator(Transform):
         # The film model is factorised once per parameter set and shared (cached).
         # Calibrated for the scene's sensor profile (its size, electrodes, film and
         # its non-uniformity, R_ex) unless the film is given here explicitly.
-        if p.model_fields_set & {"width", "height", "sheet_resistance", "r_ex", "nodes"}:
+        explicit = p.model_fields_set & {"width", "height", "sheet_resistance", "r_ex", "nodes"}
+        if explicit:
             film = get_film(p.width, p.height, (p.nodes, p.nodes), p.sheet_resistance, p.r_ex)
         else:
             film = film_for_profile(ctx.profile)
-        self._map = RatioMap.from_film(film)
+        model = model_for_film(film)
+        self.calibration: Calibration | None = None
+        if p.calibration is not None:
+            path = self._calibration_path(p.calibration)
+            cal = Calibration.load(path)
+            if not explicit:
+                cal.check_profile(ctx.profile, str(path))
+            if p.method == "ratio_approx":
+                raise ConfigError(Problem(str(path), 0, f"{ctx.node}: ratio_approx is the seed's R_ex-free "
+                                                        "approximation of the profile's film; it takes no calibration"))
+            model = cal.model(model)
+            self.calibration = cal
+        sat: float | None
+        if p.saturation == "off":
+            sat = None
+        elif p.saturation == "auto":
+            lo, hi = ctx.profile.adc.range
+            sat = 0.9 * min(abs(lo), abs(hi))
+        else:
+            sat = float(p.saturation)
+        self.kernel = TouchLocator(model, p.method, table=p.table, film=film, saturation=sat,
+                                   min_snr=p.min_snr, chi2_max=p.chi2_max, off_k=p.off_k, misfit_max=p.misfit_max)
+        if p.force_per_volt is None:
+            self.force_curve = (self.calibration.force if self.calibration and self.calibration.force
+                                else _profile_force(ctx.profile))
+        else:
+            self.force_curve = None
         self.counters: dict[str, int] = {r: 0 for r in REASONS}
-        self.counters["off_pad"] = 0
+        for _, name in FLAGS:
+            self.counters.setdefault(name, 0)
+
+    def _calibration_path(self, value: str) -> Path:
+        first = self.ctx.resolve(value)
+        if first.is_file():
+            return first
+        here = Path(value).expanduser()
+        if here.is_file():
+            return here
+        raise ConfigError(Problem(str(first), 0, f"{self.ctx.node}: no such calibration file "
+                                                 f"(looked at {first} and {here.resolve()})"))
 
     def process(self, port: str, msg: Message) -> Emitted:
         if not isinstance(msg, Spike):
             raise InputError(f"{self.ctx.node}: expected a Spike on {port!r}, got {type(msg).__name__}")
-        # Spike carries the noise sigma of the *sum*; for independent,
-        # equal channel noise each channel's sigma is half of it.
-        loc = locate_one(msg.amplitudes, msg.noise / 2.0, self._map, self.params.force_per_volt)
-        reason = loc.reason
-        self.counters[REASONS[reason]] += 1
-        if reason != OK:
+        # each amplitude's own noise; an older detector gives only the sum's
+        # (independent, equal channel noise: half of it per channel)
+        sigma = msg.channel_noise if len(msg.channel_noise) == 4 else msg.noise / 2.0
+        est = self.kernel.locate_one(msg.amplitudes, sigma, msg.peak if len(msg.peak) == 4 else None,
+                                     msg.misfit if math.isfinite(msg.misfit) else 0.0)
+        self.counters[REASONS[est.reason]] += 1
+        if est.reason != OK:
             return []
-        flags: tuple[str, ...] = ()
-        if loc.off_pad:
-            flags = ("off_pad",)
-            self.counters["off_pad"] += 1
+        flags = est.flag_names
+        for f in flags:
+            self.counters[f] += 1
+        a = abs(est.amplitude)
+        if self.force_curve is None:
+            force = a * float(self.params.force_per_volt)
+        else:
+            force = self.force_curve.one(a)
+        snr = msg.pulse_snr if msg.pulse_snr > 0 else msg.snr
+        vxx, vxy, vyy = est.cov
         touch = Touch(
             index=msg.index,
             rate=msg.rate,
-            x=loc.x,
-            y=loc.y,
-            force=loc.force,
-            sigma=loc.sigma,
-            snr=float(msg.snr) if math.isfinite(msg.snr) else 0.0,
+            x=est.x,
+            y=est.y,
+            force=force if math.isfinite(force) else 0.0,
+            sigma=est.sigma,
+            snr=float(snr) if math.isfinite(snr) else 0.0,
             flags=flags,
+            sigma_x=math.sqrt(max(vxx, 0.0)),
+            sigma_y=math.sqrt(max(vyy, 0.0)),
+            cov_xy=vxy,
+            amplitude=est.amplitude,
+            method=self.params.method,
         )
         return [("touch", touch)]
+
+    def metrics(self) -> dict[str, float]:
+        return {k: float(v) for k, v in self.counters.items()}
 
     def state(self) -> Any:
         # stateless apart from its counters; hand those over so totals continue

@@ -3,7 +3,10 @@
 A thin adapter over :class:`bioai2d.dsp.spikes.SpikeDetector` (see there for
 the algorithm). Millisecond parameters are turned into samples at the first
 block, when the rate is known. Emits one :class:`~bioai2d.messages.Spike` per
-valid pulse, at its peak sample index; with no touch it emits nothing, which
+valid pulse, at its peak sample index, its ``amplitudes`` the matched-filter
+estimate over the pulse (``amplitudes: fit``, the default) or the channel
+values at the peak (``peak``, the seed's way), with their noise and the
+pulse's SNR; with no touch it emits nothing, which
 is what keeps everything downstream idle. A serial gap (an index jump) is
 handled by index: the missing samples count as quiet, and the noise windows
 stay aligned to absolute indices.
@@ -11,8 +14,9 @@ stay aligned to absolute indices.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 from pydantic import Field
 
@@ -29,6 +33,15 @@ class DetectorHandover:
     rate: float
     config: DetectorConfig
     state: DetectorState
+
+
+def _peak_snr(e: SpikeEvent) -> float:
+    """The pulse SNR of the peak amplitudes: |sum| / RMS channel noise."""
+    n = len(e.channel_noise)
+    if not n:
+        return 0.0
+    rms = max(math.sqrt(sum(v * v for v in e.channel_noise) / n), 1e-15)
+    return min(abs(sum(e.amplitudes)) / rms, 1e300)
 
 
 class SpikeDetector(Transform):
@@ -60,6 +73,16 @@ class SpikeDetector(Transform):
         floor: float = Field(
             1e-3, ge=0, allow_inf_nan=False, description="absolute minimum threshold on |sum| (V)"
         )
+        amplitudes: Literal["fit", "peak"] = Field(
+            "fit", description="fit: matched-filter amplitudes over the pulse window; peak: channel values at the peak"
+        )
+        fit_pre_ms: float = Field(
+            1.5, ge=0, le=100, allow_inf_nan=False, description="matched-filter window before the peak (ms)"
+        )
+        fit_post_ms: float = Field(
+            3.0, ge=0, le=1000, allow_inf_nan=False,
+            description="matched-filter window after the peak (ms; at most refractory_ms)",
+        )
 
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
@@ -76,15 +99,23 @@ class SpikeDetector(Transform):
             noise_windows=p.noise_windows,
             min_channel_snr=p.min_channel_snr,
             floor=p.floor,
+            fit_pre_ms=p.fit_pre_ms,
+            fit_post_ms=p.fit_post_ms,
         )
 
     def _spikes(self, events: list[SpikeEvent]) -> Emitted:
         rate = self._rate
+        if self.params.amplitudes == "fit":
+            return [
+                ("spike", Spike(index=e.index, rate=rate, amplitudes=e.fit or e.amplitudes, snr=e.snr,
+                                noise=e.noise, peak=e.amplitudes, channel_noise=e.fit_noise or e.channel_noise,
+                                pulse_snr=e.pulse_snr, misfit=e.misfit))
+                for e in events
+            ]
         return [
-            (
-                "spike",
-                Spike(index=e.index, rate=rate, amplitudes=e.amplitudes, snr=e.snr, noise=e.noise),
-            )
+            ("spike", Spike(index=e.index, rate=rate, amplitudes=e.amplitudes, snr=e.snr, noise=e.noise,
+                            peak=e.amplitudes, channel_noise=e.channel_noise,
+                            pulse_snr=_peak_snr(e)))
             for e in events
         ]
 

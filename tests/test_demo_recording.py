@@ -151,7 +151,7 @@ def _touches():
     ctx = StageContext(node="x")
     bp = Bandpass(Bandpass.Params(), ctx)
     det = SpikeDetector(SpikeDetector.Params(), ctx)
-    loc = Locator(Locator.Params(), ctx)
+    loc = Locator(Locator.Params(method="ratio"), ctx)  # (this test is about the ratio map)
     touches = []
     blk = 512
     for i in range(0, rec.samples.shape[0], blk):
@@ -201,8 +201,9 @@ def test_locator_on_the_demo_touches():
     assert np.all(err <= distortion + 5 * sig)  # known distortion + noise, per touch
     assert rmse < bound
     # the residual is the noise the locator reports (sigma is the RMS per axis,
-    # and conservative: it treats the common-mode hum as independent noise)
-    assert np.sqrt(np.mean(resid**2)) / np.sqrt(2) < np.median(sig)
+    # from each pulse's matched-filter amplitude noise; it varies with the SNR,
+    # so compare RMS with RMS)
+    assert np.sqrt(np.mean(resid**2)) / np.sqrt(2) < 1.15 * np.sqrt(np.mean(sig**2))
     assert np.median(resid) < 2.0
     # presses: the median of a touch's estimates is close to the predicted point
     for s in rec.segments:

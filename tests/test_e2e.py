@@ -79,8 +79,9 @@ def test_process_touchpad_scene_matches_the_known_touches(recording, tmp_path):
     r = bioai2d("process", str(REPO / "configs/touchpad.yaml"), "--input", str(csv), "--out", str(out))
     assert r.returncode == 0, r.stderr
     events = read_jsonl(out)
-    assert {e["topic"] for e in events} == {"touch"}  # the touchpad scene publishes touch only
-    check_touches(events, rec)
+    # the touchpad scene publishes touches, and the tracker's tracks and swipes
+    assert "touch" in {e["topic"] for e in events} <= {"touch", "track", "swipe"}
+    check_touches([e for e in events if e["topic"] == "touch"], rec)
 
 
 def test_process_events_do_not_depend_on_block_size(recording, tmp_path):

@@ -148,7 +148,7 @@ def _stage(**kw) -> Locator:
 
 
 def test_stage_makes_touches_with_the_spikes_index(film):
-    stage = _stage()
+    stage = _stage(method="ratio", force_per_volt=2.0)
     v = film.voltages(42.0, 58.0, -4e-7)  # a negative pulse
     spike = Spike(index=12345, rate=10000.0, amplitudes=tuple(v), snr=80.0, noise=4e-3)
     (port, t), = stage.process("spike", spike)
@@ -160,21 +160,25 @@ def test_stage_makes_touches_with_the_spikes_index(film):
 
 
 def test_stage_drops_bad_spikes_and_counts_reasons():
-    stage = _stage()
+    stage = _stage(method="ratio")
     bad = [(0.0, 0.0, 0.0, 0.0), (float("nan"), 1.0, 1.0, 1.0), (0.3, 0.2, -0.1, 0.2)]
     for a in bad:
         assert list(stage.process("spike", Spike(index=1, rate=1e4, amplitudes=a, noise=1e-3))) == []
     (_, t), = stage.process("spike", Spike(index=2, rate=1e4, amplitudes=(0.01, 0.9, 0.01, 0.01), noise=1e-3))
-    assert t.flags == ("off_pad",)
-    assert stage.counters == {"ok": 1, "non_finite": 1, "too_small": 1, "sign_mixed": 1, "off_pad": 1}
-    succ = _stage()
+    # clipped onto the corner nearest E2: off the pad, and within reach of the electrode
+    assert t.flags == ("off_pad", "near_electrode")
+    assert stage.counters == {"ok": 1, "non_finite": 1, "too_small": 1, "sign_mixed": 1, "saturated": 0,
+                              "off_pad": 1, "near_electrode": 1, "poor_fit": 0, "overlap": 0}
+    succ = _stage(method="ratio")
     succ.restore(stage.state())
     assert succ.counters == stage.counters
 
 
 def test_stage_params_validation():
     for kw, field in [
-        (dict(method="isoline"), "method"),
+        (dict(method="isobar"), "method"),
+        (dict(table=4), "table"),
+        (dict(saturation="sometimes"), "saturation"),
         (dict(width=-1), "width"),
         (dict(height=float("nan")), "height"),
         (dict(sheet_resistance=0), "sheet_resistance"),

@@ -82,8 +82,10 @@ def test_process_finds_the_true_pulses(recording, tmp_path):
     r = bioai2d("process", str(REPO / "configs" / "touchpad.yaml"), "--input", str(recording / "rec.csv"),
                 "--out", str(out))
     assert r.returncode == 0, r.stderr
-    touches = [json.loads(line) for line in out.read_text().splitlines()]
-    assert touches and {e["topic"] for e in touches} == {"touch"}
+    events = [json.loads(line) for line in out.read_text().splitlines()]
+    # (the touchpad scene also publishes the tracker's tracks and swipes)
+    assert "touch" in {e["topic"] for e in events} <= {"touch", "track", "swipe"}
+    touches = [e for e in events if e["topic"] == "touch"]
     truth = rows(recording / "rec.truth.csv")
     t = np.array([float(p["t"]) for p in truth])
     xy = np.array([[float(p["x"]), float(p["y"])] for p in truth])

@@ -19,11 +19,13 @@ map anchored on the mid-edges errs by up to 18 mm in the central
 and err by about 5 mm at most in that square. Each axis is still inverted on
 its own, so the isolines' bending towards the corners (Supp. Figs. 13-14)
 is not undone: the two-dimensional inversions (isoline intersection,
-maximum likelihood) are a later issue; this is the cheap baseline.
+maximum likelihood) are in :mod:`bioai2d.locate`, whose ``ratio`` method maps
+the same ratios through the same kind of centre-line curves (of the smooth
+model, with per-channel noise and a full covariance); this module is kept as
+the plain baseline kernel and for its reason codes.
 
-Force is ``|S| * force_per_volt``: a **placeholder** gain until force
-calibration exists (the pulse size grows with pressing force, Fig. 3d, but the
-gain depends on the device and the bandpass).
+Force is ``|S| * force_per_volt``: a linear gain (the locator stage uses the
+force curve of :mod:`bioai2d.locate.force` unless given ``force_per_volt``).
 
 Uncertainty: first-order propagation of an independent per-channel noise
 sigma through the ratio,

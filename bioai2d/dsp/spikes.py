@@ -28,8 +28,32 @@ time. So:
 * Above-threshold samples whose gaps are at most ``refractory`` samples belong
   to one pulse (a biphasic pulse and its filter ringing cross the threshold
   several times); the pulse's spike is its peak, the sample of largest |sum|
-  (first such sample on ties). The channel amplitudes are the channel values
-  at that index.
+  (first such sample on ties). ``amplitudes`` are the channel values at that
+  index (the seed's "peak" amplitudes, kept for the coincidence test).
+* Matched-filter amplitudes (``fit``): the film only *splits* one current
+  pulse, so the four channels carry one common shape p(t) in proportions
+  f_k. The best estimate of each share uses the whole pulse, not one sample:
+  over the window [peak - fit_pre, peak + fit_post] the sum s(t) (which is
+  the common shape, at twice a channel's SNR) is the template, and each
+  channel is fitted to it by generalised least squares,
+
+      fit_k = s_peak * (s' M y_k - b C_k) / (s' M s - b C_sum),
+
+  with ``M`` the inverse of the noise's temporal correlation (Toeplitz of its
+  autocorrelation, estimated on the same noise windows as sigma), so noise
+  that shares the pulse's band is not mistaken for pulse; ``b C`` removes the
+  bias of a template that carries the channels' own noise (E[n_j' M n_k] =
+  C_jk tr(M T)). ``sum(fit) == s_peak`` (up to that correction), so the fit
+  keeps the peak's units (volts) and only the *split* gains accuracy. Each
+  fitted amplitude's noise ``fit_noise_k = sigma_k sqrt(q' T q) / |p' q|``
+  (p the template scaled to 1 at the peak, q = M p, T the correlation) is
+  exact for the estimator used, and ``pulse_snr = |sum(fit)| / rms(fit_noise)``
+  is the SNR that sets the position accuracy (bioai2d.locate). The window is
+  captured while the pulse is open (a ring of the last ``fit_pre`` samples
+  before each block, and the post-peak samples filled in as blocks arrive;
+  ``fit_post <= refractory``, so it is complete when the pulse closes), so the
+  fit, too, is the same for any block split. Missing samples (gaps) count as
+  0, as for detection; at the end of the stream the window is cut short.
 * Coincidence ("valid" peak): every channel at the peak has the sign of the
   sum and exceeds ``min_channel_snr`` times that channel's noise sigma
   (estimated the same way). A pulse failing this is counted and dropped.
@@ -72,17 +96,27 @@ MAD_SAMPLES = 512
 #: Noise sigma used in ratios when the estimate is exactly 0 (digital silence),
 #: so that an SNR is always finite.
 _TINY_SIGMA = 1e-15
+#: Ridge added to the noise's correlation matrix before inverting it (relative
+#: to its diagonal, 1): band-limited noise makes the Toeplitz matrix nearly
+#: singular, and the ridge keeps the fit's weights bounded (a 1e-2 ridge loses
+#: nothing measurable against an exact inverse on the simulator's noise).
+FIT_RIDGE = 1e-2
 
 
 @dataclass(frozen=True)
 class SpikeEvent:
-    """One valid pulse. ``amplitudes`` are the channel values at the peak (V)."""
+    """One valid pulse. ``amplitudes`` are the channel values at the peak (V);
+    ``fit`` the matched-filter amplitudes (V) and ``fit_noise`` their noise sigma."""
 
     index: int
     amplitudes: tuple[float, ...]
     snr: float  # |sum| / sigma(sum)
     noise: float  # sigma of the sum (V) in effect at the peak
-    channel_noise: tuple[float, ...] = ()  # sigma of each channel (V)
+    channel_noise: tuple[float, ...] = ()  # sigma of each channel's samples (V)
+    fit: tuple[float, ...] = ()  # matched-filter (GLS) amplitudes over the pulse window (V)
+    fit_noise: tuple[float, ...] = ()  # sigma of each fitted amplitude (V)
+    pulse_snr: float = 0.0  # |sum(fit)| / rms(fit_noise)
+    misfit: float = 0.0  # the fit's reduced chi^2 over the window: ~1 for one pulse, >> 1 for overlapping ones
 
 
 @dataclass(frozen=True)
@@ -95,6 +129,8 @@ class DetectorConfig:
     history: int = 5
     min_channel_snr: float = 3.0
     floor: float = 1e-3
+    fit_pre: int | None = None  # matched-filter window: samples before the peak (None: 15, within window / 2) ...
+    fit_post: int | None = None  # ... and after it (None: 30, within `refractory`)
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -112,6 +148,19 @@ class DetectorConfig:
             bad("min_channel_snr", "must be a non-negative number")
         if not (math.isfinite(self.floor) and self.floor >= 0):
             bad("floor", "must be a non-negative voltage")
+        # defaults: 1.5 ms / 3 ms at 10 kHz, within what the window and refractory time allow
+        if self.fit_pre is None:
+            object.__setattr__(self, "fit_pre", min(15, self.window // 2))
+        if self.fit_post is None:
+            object.__setattr__(self, "fit_post", min(30, self.refractory))
+        if not (isinstance(self.fit_pre, int) and 0 <= self.fit_pre <= self.window // 2):
+            bad("fit_pre", "must be 0 .. half a noise window of samples")
+        if not (isinstance(self.fit_post, int) and 0 <= self.fit_post <= self.refractory):
+            bad("fit_post", "must be 0 .. the refractory time in samples (the pulse closes then)")
+
+    @property
+    def fit_length(self) -> int:
+        return self.fit_pre + self.fit_post + 1
 
     @classmethod
     def from_ms(
@@ -123,17 +172,71 @@ class DetectorConfig:
         noise_windows: int = 5,
         min_channel_snr: float = 3.0,
         floor: float = 1e-3,
+        fit_pre_ms: float = 1.5,
+        fit_post_ms: float = 3.0,
     ) -> "DetectorConfig":
         if not (math.isfinite(rate) and rate > 0):
             raise ConfigError(f"spike detector: sample rate must be positive, got {rate!r}")
+        refractory = max(1, int(round(refractory_ms * 1e-3 * rate)))
+        window = max(8, int(round(noise_window_ms * 1e-3 * rate)))
         return cls(
             threshold=float(threshold),
-            refractory=max(1, int(round(refractory_ms * 1e-3 * rate))),
-            window=max(8, int(round(noise_window_ms * 1e-3 * rate))),
+            refractory=refractory,
+            window=window,
             history=int(noise_windows),
             min_channel_snr=float(min_channel_snr),
             floor=float(floor),
+            # the post-peak part must be in hand when the pulse closes (refractory)
+            fit_pre=min(max(0, int(round(fit_pre_ms * 1e-3 * rate))), window // 2),
+            fit_post=min(max(0, int(round(fit_post_ms * 1e-3 * rate))), refractory),
         )
+
+
+class NoiseModel:
+    """The noise in effect for a stretch of samples: sigmas, and for the matched
+    filter its temporal correlation ``rho`` (lags 0..L-1, common to the channels:
+    they share the bandpass) and the channels' correlation ``corr`` (mains hum is
+    nearly common-mode). The fit's matrices are derived once, on first use."""
+
+    def __init__(self, sigma_sum: float, sigma_ch: tuple[float, ...], rho: np.ndarray | None,
+                 corr: np.ndarray | None):
+        self.sigma_sum = sigma_sum
+        self.sigma_ch = sigma_ch
+        self.rho = rho
+        self.corr = corr
+        self._mats: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+
+    def matrices(self, length: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """(M, T, b) for a window of ``length``: T the correlation (Toeplitz of rho,
+        made positive definite), M = (T + ridge)^-1, b = tr(M T)."""
+        got = self._mats.get(length)
+        if got is None:
+            from scipy.linalg import toeplitz
+
+            if self.rho is None or self.rho.size < length:
+                rho = np.zeros(length)
+                rho[0] = 1.0  # unknown: white
+            else:
+                rho = self.rho[:length]
+            T = toeplitz(rho)
+            eye = np.eye(length)
+            # a median of estimated autocorrelations need not be positive
+            # semi-definite (Cholesky is the cheap test); if not, clip its
+            # negative eigenvalues, so that variances stay >= 0
+            try:
+                np.linalg.cholesky(T + 1e-9 * eye)
+            except np.linalg.LinAlgError:
+                lam, V = np.linalg.eigh(T)
+                T = (V * np.maximum(lam, 1e-9)) @ V.T
+            M = np.linalg.inv(T + FIT_RIDGE * eye)
+            got = (M, T, float(np.trace(M @ T)))
+            self._mats[length] = got
+        return got
+
+    def channel_cov(self) -> np.ndarray:
+        s = np.asarray(self.sigma_ch, dtype=np.float64)
+        corr = self.corr if self.corr is not None and self.corr.shape == (s.size, s.size) else np.eye(s.size)
+        return corr * np.outer(s, s)
 
 
 @dataclass
@@ -145,6 +248,10 @@ class _OpenPulse:
     peak_values: tuple[float, ...]  # channel values at the peak
     sigma_sum: float  # noise in effect at the peak
     sigma_ch: tuple[float, ...]
+    noise: NoiseModel | None = None  # ... all of it (for the fit)
+    win: np.ndarray | None = None  # (fit_length, channels): the samples around the peak
+    win_start: int = 0  # absolute index of win[0]
+    filled: int = 0  # absolute index one past the last sample copied into win
 
 
 @dataclass
@@ -157,14 +264,21 @@ class DetectorState:
     win_buf: np.ndarray | None = None  # (window, channels + 2): channels..., sum, pulse mask
     win_fill: int = 0
     last_above: int | None = None  # latest above-threshold sample index (for the noise mask)
-    history: deque = field(default_factory=deque)  # of (sigma_sum, sigma_ch) tuples
+    history: deque = field(default_factory=deque)  # of (sigma_sum, sigma_ch, rho, corr) tuples
     open: _OpenPulse | None = None
+    ring: np.ndarray | None = None  # the last fit_pre samples before next_index (0 where unknown)
     non_finite: int = 0  # input values treated as 0
     rejected: int = 0  # pulses that failed the coincidence test
     emitted: int = 0
 
     def copy(self) -> "DetectorState":
         return copy.deepcopy(self)
+
+
+def _snr(amps: np.ndarray, sigma: np.ndarray) -> float:
+    """The issue's pulse SNR: |sum of the amplitudes| / per-channel noise (RMS over channels)."""
+    rms = max(math.sqrt(float(np.mean(sigma * sigma))), _TINY_SIGMA)
+    return min(abs(float(np.sum(amps))) / rms, 1e300)
 
 
 def _mad_sigma(a: np.ndarray) -> np.ndarray:
@@ -182,7 +296,7 @@ class SpikeDetector:
             raise ConfigError(f"spike detector: need at least one channel, got {channels}")
         self.config = config
         self.state = state if state is not None else DetectorState(channels=channels)
-        self._noise_cache: tuple[float, tuple[float, ...]] | None = None  # derived from history
+        self._noise_cache: NoiseModel | None = None  # derived from history
         self._fix_history()
 
     def _fix_history(self) -> None:
@@ -208,27 +322,67 @@ class SpikeDetector:
     # -------------------------------------------------------------- noise
     def _noise(self) -> tuple[float, tuple[float, ...]] | None:
         """(sigma of the sum, sigma per channel): medians over the window history."""
+        m = self._noise_model()
+        return None if m is None else (m.sigma_sum, m.sigma_ch)
+
+    def _noise_model(self) -> NoiseModel | None:
+        """The noise over the window history: medians of each window's estimates."""
         if self._noise_cache is None:
             h = self.state.history
             if not h:
                 return None
             sums = np.array([e[0] for e in h])
             chans = np.array([e[1] for e in h])
-            self._noise_cache = (float(np.median(sums)), tuple(np.median(chans, axis=0).tolist()))
+            L = self.config.fit_length
+            # windows from a predecessor with another fit window carry no usable rho
+            rhos = [e[2] for e in h if len(e) > 2 and e[2] is not None and e[2].size == L]
+            corrs = [e[3] for e in h if len(e) > 3 and e[3] is not None and e[3].shape == (self.state.channels,) * 2]
+            self._noise_cache = NoiseModel(
+                float(np.median(sums)), tuple(np.median(chans, axis=0).tolist()),
+                np.median(np.array(rhos), axis=0) if rhos else None,
+                np.median(np.array(corrs), axis=0) if corrs else None,
+            )
         return self._noise_cache
 
     def _finish_window(self) -> None:
         st = self.state
         if st.win_buf is not None and st.win_fill >= MIN_WINDOW_FILL * self.config.window:
-            buf = st.win_buf[: st.win_fill]
-            quiet = buf[:, -1] == 0.0
-            if quiet.sum() >= MIN_WINDOW_FILL * st.win_fill:
-                buf = buf[quiet]
+            full = st.win_buf[: st.win_fill]
+            quiet = full[:, -1] == 0.0
+            use_quiet = quiet.sum() >= MIN_WINDOW_FILL * st.win_fill
+            buf = full[quiet] if use_quiet else full
             stride = max(1, buf.shape[0] // MAD_SAMPLES)
             s = _mad_sigma(buf[::stride, :-1])
-            st.history.append((float(s[-1]), s[:-1].copy()))
+            rho, corr = self._correlations(full[:, : st.channels], quiet if use_quiet else None)
+            st.history.append((float(s[-1]), s[:-1].copy(), rho, corr))
             self._noise_cache = None
         st.win_id, st.win_fill = None, 0
+
+    def _correlations(self, x: np.ndarray, quiet: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The window's noise autocorrelation (lags 0..fit_length-1, normalised, averaged
+        over the channels) and channel correlation, on its quiet samples only: the
+        masked estimator sum(m_t m_t+l x_t x_t+l) / sum(m_t m_t+l) keeps lags exact
+        across the holes the pulses leave."""
+        L = self.config.fit_length
+        n = x.shape[0]
+        if n < 2 * L:
+            return None, None
+        m = np.ones(n) if quiet is None else quiet.astype(np.float64)
+        xm = x * m[:, None]
+        nfft = 1 << int(math.ceil(math.log2(2 * n)))
+        cxx = np.fft.irfft(np.abs(np.fft.rfft(xm, nfft, axis=0)) ** 2, nfft, axis=0)[:L]
+        cmm = np.fft.irfft(np.abs(np.fft.rfft(m, nfft)) ** 2, nfft)[:L]
+        cmm = np.maximum(np.rint(cmm), 1.0)  # pair counts (FFT round-off removed)
+        acov = cxx / cmm[:, None]
+        var = acov[0]
+        ok = var > 0
+        if not ok.any():
+            return None, None
+        rho = (acov[:, ok] / var[ok]).mean(axis=1)
+        cov = (xm.T @ xm) / cmm[0]
+        d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+        corr = np.clip(cov / np.outer(d, d), -1.0, 1.0)
+        return rho, corr
 
     # -------------------------------------------------------------- main
     def step(self, index: int, block: np.ndarray) -> list[SpikeEvent]:
@@ -257,6 +411,9 @@ class SpikeDetector:
         s = x[:, 0].copy()
         for k in range(1, st.channels):
             s += x[:, k]
+        self._shift_ring(index)
+        if st.open is not None:
+            self._fill(st.open, index, x)
 
         # Thresholds and noise per sample, window segment by segment. The
         # estimate used for window w only involves windows < w, all of which
@@ -272,15 +429,15 @@ class SpikeDetector:
             end = min(n, (w + 1) * W - index)
             if st.win_id is not None and st.win_id != w:
                 self._finish_window()  # a gap skipped the end of that window
-            noise = self._noise()
+            noise = self._noise_model()
             m = end - pos
             if noise is None:
                 above_mask[pos:end] = False  # warm-up: noise unknown, detect nothing
-                seg_noise.append((pos, end, 0.0, None))
+                seg_noise.append((pos, end, 0.0, None, None))
             else:
-                thr = max(cfg.threshold * noise[0], cfg.floor)
+                thr = max(cfg.threshold * noise.sigma_sum, cfg.floor)
                 np.greater(a[pos:end], thr, out=above_mask[pos:end])
-                seg_noise.append((pos, end, noise[0], noise[1]))
+                seg_noise.append((pos, end, noise.sigma_sum, noise.sigma_ch, noise))
             if st.win_id is None:
                 st.win_id = w
                 if st.win_buf is None:
@@ -318,8 +475,44 @@ class SpikeDetector:
         # a pulse whose refractory time has passed inside this block is done
         if st.open is not None and st.open.last_above + cfg.refractory <= index + n - 1:
             self._close(out)
+        self._keep_ring(index, x)
         st.next_index = index + n
         return out
+
+    # ------------------------------------------------------- fit window
+    def _shift_ring(self, index: int) -> None:
+        """Make the ring hold samples [index - fit_pre, index): a gap shifts zeros in."""
+        st, P = self.state, self.config.fit_pre
+        if st.ring is None or st.ring.shape != (P, st.channels) or st.next_index is None:
+            st.ring = np.zeros((P, st.channels))
+            return
+        jump = index - st.next_index
+        if jump > 0 and P:
+            keep = max(0, P - jump)
+            ring = np.zeros((P, st.channels))
+            if keep:
+                ring[:keep] = st.ring[P - keep:]
+            st.ring = ring
+
+    def _keep_ring(self, index: int, x: np.ndarray) -> None:
+        st, P = self.state, self.config.fit_pre
+        if not P:
+            return
+        n = x.shape[0]
+        if n >= P:
+            st.ring = x[n - P:].copy()
+        else:
+            st.ring = np.concatenate([st.ring[n:], x])
+
+    def _fill(self, op: _OpenPulse, index: int, x: np.ndarray) -> None:
+        """Copy the block's samples that fall in the pulse's fit window."""
+        if op.win is None:
+            return
+        end = op.win_start + op.win.shape[0]
+        a, b = max(op.filled, index, op.win_start), min(end, index + x.shape[0])
+        if a < b:
+            op.win[a - op.win_start : b - op.win_start] = x[a - index : b - index]
+        op.filled = max(op.filled, b)
 
     def _pulses(self, index, x, s, a, above, seg_noise, out) -> None:
         """Group above-threshold samples into pulses (a loop over runs, not samples)."""
@@ -345,8 +538,7 @@ class SpikeDetector:
             self._set_peak(op, index, p, x, s, a, seg_noise, seg_starts)
             st.open = op
 
-    @staticmethod
-    def _set_peak(op, index, p, x, s, a, seg_noise, seg_starts) -> None:
+    def _set_peak(self, op, index, p, x, s, a, seg_noise, seg_starts) -> None:
         seg = seg_noise[bisect.bisect_right(seg_starts, p) - 1]
         op.peak = index + p
         op.peak_abs = float(a[p])
@@ -354,6 +546,18 @@ class SpikeDetector:
         op.peak_values = tuple(x[p].tolist())
         op.sigma_sum = seg[2]
         op.sigma_ch = seg[3]
+        op.noise = seg[4]
+        # (re)capture the fit window around the new peak: its start from the
+        # ring (samples before this block) and this block, the rest as it comes
+        cfg, st = self.config, self.state
+        P = cfg.fit_pre
+        op.win = np.zeros((cfg.fit_length, st.channels))
+        op.win_start = op.peak - P
+        from_ring = max(0, P - p)  # window rows that precede this block
+        if from_ring:
+            op.win[:from_ring] = st.ring[P - from_ring:]
+        op.filled = index
+        self._fill(op, index, x)
 
     def _close(self, out: list[SpikeEvent]) -> None:
         cfg, st = self.config, self.state
@@ -369,6 +573,7 @@ class SpikeDetector:
                 st.rejected += 1
                 return
         sigma = max(op.sigma_sum, _TINY_SIGMA)
+        fit, fit_noise, pulse_snr, misfit = self._fit(op)
         out.append(
             SpikeEvent(
                 index=op.peak,
@@ -376,9 +581,64 @@ class SpikeDetector:
                 snr=min(op.peak_abs / sigma, 1e300),
                 noise=op.sigma_sum,
                 channel_noise=op.sigma_ch,
+                fit=fit,
+                fit_noise=fit_noise,
+                pulse_snr=pulse_snr,
+                misfit=misfit,
             )
         )
         st.emitted += 1
+
+    def _fit(self, op: _OpenPulse) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
+        """Matched-filter amplitudes of a closed pulse (see the module docstring)."""
+        peak = np.asarray(op.peak_values, dtype=np.float64)
+        ch_sigma = np.maximum(np.asarray(op.sigma_ch, dtype=np.float64), _TINY_SIGMA)
+        fallback = (op.peak_values, tuple(ch_sigma.tolist()), _snr(peak, ch_sigma), 0.0)
+        if op.win is None or op.noise is None or op.win.shape[0] != self.config.fit_length:
+            return fallback  # (a predecessor with another window: its open pulse keeps the peak)
+        # the part of the window that exists (cut short at the end of a stream)
+        L = min(op.win.shape[0], max(0, op.filled - op.win_start))
+        j0 = self.config.fit_pre
+        if L <= j0:
+            return fallback
+        w = np.ascontiguousarray(op.win[:L])
+        s = w[:, 0].copy()
+        for k in range(1, w.shape[1]):
+            s += w[:, k]
+        s_peak = s[j0]
+        if s_peak == 0.0:
+            return fallback
+        if L == op.win.shape[0]:
+            M, T, b = op.noise.matrices(L)
+        else:  # rare: a truncated window, its own (uncached) matrices
+            M, T, b = NoiseModel(op.noise.sigma_sum, op.noise.sigma_ch, op.noise.rho, op.noise.corr).matrices(L)
+        C = op.noise.channel_cov()
+        sM = M @ s
+        den_raw = float(s @ sM)
+        num = w.T @ sM - b * C.sum(axis=1)
+        den = den_raw - b * float(C.sum())
+        # at very low SNR the noise correction could swamp the template: keep it uncorrected
+        if not den > 0.25 * den_raw:
+            num, den = w.T @ sM, den_raw
+        if not (den > 0 and math.isfinite(den)):
+            return fallback
+        fit = s_peak * num / den
+        p = s / s_peak
+        q = M @ p
+        gain = math.sqrt(max(float(q @ T @ q), 0.0)) / abs(float(p @ q))
+        if not (gain > 0 and math.isfinite(gain)):
+            return fallback
+        fit_noise = ch_sigma * gain
+        # Is the window one pulse? Then each channel is its share of one shape
+        # and the residual is noise: r' M r ~ sigma_k^2 tr(M T) per channel. Two
+        # pulses from different places (two fingers within a few ms) have
+        # different splits, and their residual stands out.
+        resid = w - np.outer(p, fit)
+        rM = M @ resid
+        misfit = float(np.sum(np.einsum("tk,tk->k", resid, rM) / (ch_sigma * ch_sigma))) / (b * w.shape[1])
+        if not (np.all(np.isfinite(fit)) and np.all(np.isfinite(fit_noise)) and math.isfinite(misfit)):
+            return fallback
+        return tuple(fit.tolist()), tuple(fit_noise.tolist()), _snr(fit, fit_noise), min(misfit, 1e300)
 
     def flush(self) -> list[SpikeEvent]:
         """End of stream: the open pulse, if any, is complete now."""

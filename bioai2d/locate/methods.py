@@ -1,0 +1,840 @@
+"""Locator methods: four pulse amplitudes (and their noise) -> position, covariance, amplitude.
+
+All methods share the forward model ``a_k = A f_k(x, y) + n_k``
+(:mod:`bioai2d.locate.model`) and one screening of the input:
+
+* ``ratio`` (eq. 22-23): ``rx = (V1+V2)/S``, ``ry = (V1+V4)/S``, each mapped on
+  its axis through the model's ratio along the centre line. Exact on the centre
+  lines; elsewhere the isolines bend (Supp. Figs. 13-14) and it errs.
+* ``ratio_approx`` (eq. 24-25): the same voltage ratios mapped through the
+  R_ex-free ratio of the film's branch resistances, ``(1/R1+1/R2)/sum(1/Rk)``:
+  what the seed's approximation gives (it needs the profile's film; no calibration).
+* ``ratio3`` (Supp. Fig. 12, third formula): ``x3 = (1/V3+1/V4)/sum(1/Vk)``,
+  ``y3 = (1/V2+1/V3)/sum(1/Vk)`` (DESIGN.md's electrode numbering; see
+  :func:`bioai2d.locate.model.inverse_ratios`), through the centre-line curves.
+* ``isoline``: the two ratios inverted *jointly* through a table: a
+  ``table x table`` grid whose nodes hold the pad point with
+  those ratios (found once by Gauss-Newton on the model), the local inverse
+  Jacobian (for the covariance) and the distance of the node from the pad's
+  image in ratio space (0 inside: the off-pad test). The table is regular not
+  in the ratios but in their per-axis centre-line positions (see
+  :class:`IsolineTable`), so its nodes are spread evenly over the pad. A
+  lookup is a bilinear interpolation: the isoline intersection of Supp. Note 5.
+* ``ml``: maximum likelihood over (x, y, A) with independent Gaussian channel
+  noise: Gauss-Newton with step halving on the model, warm-started from the
+  isoline table; the covariance is the inverse Fisher information at the
+  estimate. It uses all three degrees of freedom of the four fractions (the
+  ratio methods use two combinations of them), and weighs each channel by its
+  own noise. The mirror continuation of the model lets it step over an edge.
+
+Screening (every method): a non-finite amplitude or noise (``non_finite``), a
+sum below ``min_sum`` or below ``min_snr`` times its own noise (``too_small``:
+no ratio from noise), a channel of the opposite sign (``sign_mixed``; for
+``ml`` only if it is opposite by more than ``mixed_k`` of its own sigma, since
+``A f_k + noise`` may dip below 0 for a small share), or a channel at the ADC
+rail (``saturated``: its share is wrong) give no estimate and a counted reason.
+``ml`` instead fits the remaining channels when at least three are unsaturated,
+flagging the touch ``saturated``. An estimate can be flagged ``off_pad``
+(clipped onto the pad; for ``isoline``/``ml``: the ratios lie farther than
+``off_k`` of their own sigma from anything the pad produces), ``near_electrode``
+(within the model's ``near_radius``, where R_ex and the electrode's size
+matter) and, for ``ml``, ``poor_fit`` (chi^2 of the 1 remaining degree of
+freedom above ``chi2_max``: not one point's split, e.g. two simultaneous
+contacts), and ``overlap`` when the detector's matched filter says the pulse
+window held more than one pulse (``misfit > misfit_max``: two fingers' pulses
+within a few ms; their split is a mixture, typically 5-15 mm off). No output
+is ever NaN or Inf: where ``reason != OK`` everything is 0.
+
+Everything is vectorised over pulses (the bench and the calibration fit
+thousands at once); the stage calls it with one pulse (:meth:`TouchLocator.locate_one`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from ..errors import ConfigError
+from .model import AxisCurve, ForwardModel, approx_curves, centre_line, inverse_ratios, sum_ratios
+
+OK, NON_FINITE, TOO_SMALL, SIGN_MIXED, SATURATED = 0, 1, 2, 3, 4
+REASONS = ("ok", "non_finite", "too_small", "sign_mixed", "saturated")
+#: Flag bits of an estimate.
+OFF_PAD, NEAR_ELECTRODE, POOR_FIT, SAT_FIT, OVERLAP = 1, 2, 4, 8, 16
+FLAGS = ((OFF_PAD, "off_pad"), (NEAR_ELECTRODE, "near_electrode"), (POOR_FIT, "poor_fit"), (SAT_FIT, "saturated"),
+         (OVERLAP, "overlap"))
+METHODS = ("ratio", "ratio_approx", "ratio3", "isoline", "ml")
+Method = Literal["ratio", "ratio_approx", "ratio3", "isoline", "ml"]
+
+#: Sums below this (V) are numerically zero.
+MIN_SUM = 1e-12
+#: Amplitudes beyond this (V) are treated as non-finite (no front end makes them).
+SANE = 1e6
+
+
+def flag_names(bits: int) -> tuple[str, ...]:
+    return tuple(name for bit, name in FLAGS if bits & bit)
+
+
+@dataclass(frozen=True)
+class Located:
+    """Vectorised result (arrays of the input's leading shape). Where
+    ``reason != OK`` the numbers are 0 (never NaN) and must be ignored.
+
+    ``amplitude`` is the fitted pulse size A (V, signed like the pulse; for the
+    ratio methods the amplitude sum). ``vxx, vxy, vyy``: covariance (mm^2)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    vxx: np.ndarray
+    vxy: np.ndarray
+    vyy: np.ndarray
+    amplitude: np.ndarray
+    reason: np.ndarray
+    flags: np.ndarray
+    chi2: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.reason == OK
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """RMS of the two axes' standard errors (mm)."""
+        return np.sqrt(np.maximum(self.vxx + self.vyy, 0.0) / 2)
+
+    def one(self, i=()) -> "Estimate":
+        g = lambda a: a[i].item() if np.ndim(a) else float(a)  # noqa: E731
+        return Estimate(g(self.x), g(self.y), (g(self.vxx), g(self.vxy), g(self.vyy)), g(self.amplitude),
+                        int(self.reason[i]), int(self.flags[i]), g(self.chi2))
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One pulse's result (plain floats); see :class:`Located`."""
+
+    x: float
+    y: float
+    cov: tuple[float, float, float]
+    amplitude: float
+    reason: int
+    flags: int
+    chi2: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.reason == OK
+
+    @property
+    def sigma(self) -> float:
+        return math.sqrt(max(self.cov[0] + self.cov[2], 0.0) / 2)
+
+    @property
+    def flag_names(self) -> tuple[str, ...]:
+        return flag_names(self.flags)
+
+
+# ------------------------------------------------------------------ isoline table
+
+
+class IsolineTable:
+    """(rx, ry) -> (x, y) through a ``n x n`` table.
+
+    Each ratio is first taken through its distribution over the pad (u =
+    the fraction of the pad's area whose rx is below this one, v likewise for
+    ry; piecewise linear in 1001 quantiles): near the rim the ratios change
+    slowly and a table regular in ratio space would spend few nodes there,
+    while the corners' ratios reach far out. Regular in (u, v), the nodes are
+    spread in proportion to the pad's area, and the map (u, v) -> (x, y) left
+    to the table is gentle (monotone in each coordinate).
+    """
+
+    def __init__(self, model: ForwardModel, n: int = 128, margin: float = 0.01):
+        if not 8 <= n <= 2048:
+            raise ConfigError(f"locator: table resolution must be 8..2048, got {n}")
+        self.model = model
+        self.n = n
+        W, H = model.width, model.height
+        g = 201
+        X, Y = np.meshgrid(np.linspace(0, W, g), np.linspace(0, H, g), indexing="ij")
+        rx, ry = model.ratios(X, Y)
+        q = np.linspace(0.0, 1.0, 1001)
+        self.curves = (AxisCurve.make(np.quantile(rx, q), q * W), AxisCurve.make(np.quantile(ry, q), q * H))
+        self.u0, self.u1 = -margin * W, (1 + margin) * W
+        self.v0, self.v1 = -margin * H, (1 + margin) * H
+        self.hu = (self.u1 - self.u0) / (n - 1)
+        self.hv = (self.v1 - self.v0) / (n - 1)
+        U, V = np.meshgrid(np.linspace(self.u0, self.u1, n), np.linspace(self.v0, self.v1, n), indexing="ij")
+        cx, cy = self.curves
+        R = np.column_stack([_curve_inverse(cx, U.ravel()), _curve_inverse(cy, V.ravel())])
+        # start each node at the nearest sampled pad point in ratio space, then Gauss-Newton
+        from scipy.spatial import cKDTree
+
+        _, k = cKDTree(np.column_stack([rx.ravel(), ry.ravel()])).query(R)
+        px, py, d, G = _invert_ratios(model, R, X.ravel()[k], Y.ravel()[k])
+        self.table = np.stack([px, py, d, G[:, 0, 0], G[:, 0, 1], G[:, 1, 0], G[:, 1, 1]], axis=-1)
+        self.table = self.table.reshape(n, n, 7)
+        self.table.setflags(write=False)
+
+    def lookup(self, rx, ry) -> np.ndarray:
+        """(..., 7): x, y, distance outside the image (in ratio), dx/drx, dx/dry, dy/drx, dy/dry."""
+        n = self.n
+        cx, cy = self.curves
+        u, _ = cx(rx)
+        v, _ = cy(ry)
+        fu = np.clip((u - self.u0) / self.hu, 0.0, n - 1.0)
+        fv = np.clip((v - self.v0) / self.hv, 0.0, n - 1.0)
+        i = np.minimum(np.floor(fu).astype(np.intp), n - 2)
+        j = np.minimum(np.floor(fv).astype(np.intp), n - 2)
+        a = (fu - i)[..., None]
+        b = (fv - j)[..., None]
+        t = self.table
+        out = (t[i, j] * (1 - a) * (1 - b) + t[i + 1, j] * a * (1 - b)
+               + t[i, j + 1] * (1 - a) * b + t[i + 1, j + 1] * a * b)
+        # off the pad only if every surrounding node is (an interpolated distance is
+        # > 0 just inside the image's edge too), plus how far beyond the table's box
+        out[..., 2] = np.minimum(np.minimum(t[i, j, 2], t[i + 1, j, 2]), np.minimum(t[i, j + 1, 2], t[i + 1, j + 1, 2]))
+        out[..., 2] += self._beyond(u, v, rx, ry)
+        return out
+
+    def _beyond(self, u, v, rx, ry):
+        cx, cy = self.curves
+        ou = np.maximum(self.u0 - u, 0) + np.maximum(u - self.u1, 0)
+        ov = np.maximum(self.v0 - v, 0) + np.maximum(v - self.v1, 0)
+        # (in ratio units, through the end slopes of the curves)
+        sx = (cx.r[-1] - cx.r[-2]) / (cx.pos[-1] - cx.pos[-2])
+        sy = (cy.r[-1] - cy.r[-2]) / (cy.pos[-1] - cy.pos[-2])
+        return np.hypot(ou * sx, ov * sy)
+
+
+def _curve_inverse(c: AxisCurve, pos: np.ndarray) -> np.ndarray:
+    """The ratio at a position along a centre-line curve (its end segments extended)."""
+    pos = np.asarray(pos, dtype=np.float64)
+    i = np.clip(np.searchsorted(c.pos, pos, side="right") - 1, 0, c.pos.size - 2)
+    slope = (c.r[i + 1] - c.r[i]) / (c.pos[i + 1] - c.pos[i])
+    return c.r[i] + (pos - c.pos[i]) * slope
+
+
+def _invert_ratios(model: ForwardModel, R: np.ndarray, px, py, iters: int = 30):
+    """Pad points whose ratios are nearest to ``R`` (m, 2): damped Gauss-Newton in
+    the mirrored model, folded back; returns x, y, |r(x) - R| and dxy/dr (m, 2, 2)."""
+    W, H = model.width, model.height
+    lam = np.full(px.shape, 1e-6)
+
+    def resid(x, y):
+        f, fx, fy = model.evaluate(x, y)
+        rx = f[:, 0] + f[:, 1]
+        ry = f[:, 0] + f[:, 3]
+        J = np.empty((x.size, 2, 2))
+        J[:, 0, 0] = fx[:, 0] + fx[:, 1]
+        J[:, 0, 1] = fy[:, 0] + fy[:, 1]
+        J[:, 1, 0] = fx[:, 0] + fx[:, 3]
+        J[:, 1, 1] = fy[:, 0] + fy[:, 3]
+        return np.column_stack([rx, ry]) - R, J
+
+    r, J = resid(px, py)
+    cost = np.sum(r * r, axis=1)
+    for _ in range(iters):
+        JtJ = np.einsum("nka,nkb->nab", J, J)
+        g = np.einsum("nka,nk->na", J, r)
+        scale = np.trace(JtJ, axis1=1, axis2=2)[:, None, None] + 1e-30
+        step = -np.linalg.solve(JtJ + lam[:, None, None] * scale * np.eye(2), g[..., None])[..., 0]
+        # keep steps to a few mm: the fold makes the map non-convex near the edges
+        s = np.hypot(step[:, 0], step[:, 1])
+        step *= np.minimum(1.0, 5.0 / np.maximum(s, 1e-300))[:, None]
+        nx_, ny_, _, _ = model.fold(px + step[:, 0], py + step[:, 1])
+        rn, Jn = resid(nx_, ny_)
+        cn = np.sum(rn * rn, axis=1)
+        better = cn < cost
+        px = np.where(better, nx_, px)
+        py = np.where(better, ny_, py)
+        r = np.where(better[:, None], rn, r)
+        J = np.where(better[:, None, None], Jn, J)
+        cost = np.where(better, cn, cost)
+        lam = np.where(better, lam * 0.3, lam * 10.0)
+        lam = np.clip(lam, 1e-9, 1e6)
+        if np.all(~better | (np.hypot(step[:, 0], step[:, 1]) < 1e-7)):
+            break  # every node has converged (or cannot improve)
+    d = np.sqrt(cost)
+    # local inverse (regularised where the map folds at an edge: there the
+    # position is poorly determined and the covariance says so)
+    JtJ = np.einsum("nka,nkb->nab", J, J)
+    eps = 1e-10 * (np.trace(JtJ, axis1=1, axis2=2) + 1e-30)
+    G = np.linalg.solve(JtJ + eps[:, None, None] * np.eye(2), np.transpose(J, (0, 2, 1)))
+    return np.clip(px, 0, W), np.clip(py, 0, H), d, G
+
+
+# ------------------------------------------------------------------ the kernel
+
+
+class TouchLocator:
+    """One method on one forward model, with its screening and flags (see the module docstring).
+
+    ``film``: the profile's :class:`~bioai2d.sensor.film.Film` (needed by
+    ``ratio_approx`` only). ``saturation``: |amplitude| (V) at which a channel
+    counts as railed (None: never).
+    """
+
+    def __init__(self, model: ForwardModel, method: str = "ml", *, table: int = 128, film=None,
+                 saturation: float | None = None, min_snr: float = 3.0, min_sum: float = MIN_SUM,
+                 mixed_k: float = 3.0, off_k: float = 3.0, chi2_max: float = 25.0, iterations: int = 12,
+                 tolerance: float = 1e-3, near_radius: float | None = None, misfit_max: float = 3.0):
+        if method not in METHODS:
+            raise ConfigError(f"locator: unknown method {method!r} (methods: {', '.join(METHODS)})")
+        self.model = model
+        self.method = method
+        self.saturation = saturation
+        self.min_snr = float(min_snr)
+        self.min_sum = float(min_sum)
+        self.mixed_k = float(mixed_k)
+        self.off_k = float(off_k)
+        self.chi2_max = float(chi2_max)
+        self.iterations = int(iterations)
+        self.tolerance = float(tolerance)
+        self.misfit_max = float(misfit_max)
+        self.near_radius = model.near_radius if near_radius is None else float(near_radius)
+        self.curves: tuple[AxisCurve, AxisCurve] | None = None
+        self.table: IsolineTable | None = None
+        if method == "ratio":
+            self.curves = centre_line(model, sum_ratios)
+        elif method == "ratio3":
+            self.curves = centre_line(model, inverse_ratios)
+        elif method == "ratio_approx":
+            if film is None:
+                raise ConfigError("locator: ratio_approx needs the profile's film (it uses its branch resistances)")
+            self.curves = approx_curves(film)
+        if method in ("isoline", "ml"):
+            self.table = _table(model, table)
+
+    # -------------------------------------------------------------- screening
+    def _screen(self, a, sigma, peak):
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape[-1:] != (4,):
+            raise ConfigError(f"locator: amplitudes must have 4 channels, got shape {a.shape}")
+        sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), a.shape)
+        finite = np.all(np.isfinite(a) & (np.abs(a) <= SANE), axis=-1) & np.all(
+            np.isfinite(sig) & (sig >= 0) & (sig <= SANE), axis=-1)
+        a0 = np.where(finite[..., None], a, 0.0)
+        sig0 = np.where(finite[..., None], sig, 1.0)
+        s = ((a0[..., 0] + a0[..., 1]) + a0[..., 2]) + a0[..., 3]
+        sign = np.where(s < 0, -1.0, 1.0)
+        b = a0 * sign[..., None]  # the pulse as if positive
+        s_noise = np.sqrt(np.sum(sig0 * sig0, axis=-1))
+        too_small = (np.abs(s) <= self.min_sum) | (np.abs(s) <= self.min_snr * s_noise)
+        if self.method == "ml":
+            mixed = np.any(b < -self.mixed_k * sig0, axis=-1)
+        elif self.method == "ratio3":
+            mixed = np.any(b <= 0, axis=-1)  # 1/V needs every share positive
+        else:
+            mixed = np.any(b < 0, axis=-1)
+        sat_ch = np.zeros(a.shape, dtype=bool)
+        if self.saturation is not None:
+            sat_ch = np.abs(a0) >= self.saturation
+            if peak is not None:
+                p = np.asarray(peak, dtype=np.float64)
+                if p.shape == a.shape:
+                    sat_ch |= np.where(np.isfinite(p), np.abs(p), 0.0) >= self.saturation
+        n_sat = sat_ch.sum(axis=-1)
+        saturated = n_sat > 0
+        if self.method == "ml":
+            saturated = n_sat > 1  # one railed channel: fit the other three
+        reason = np.full(a.shape[:-1], OK, dtype=np.int8)
+        reason[saturated] = SATURATED
+        reason[mixed] = SIGN_MIXED
+        reason[too_small] = TOO_SMALL
+        reason[~finite] = NON_FINITE
+        # a zero sigma (digital silence) would give infinite weights
+        sig0 = np.maximum(sig0, 1e-9 * np.abs(s)[..., None] + 1e-300)
+        return b, sig0, s, sign, reason, sat_ch
+
+    # -------------------------------------------------------------- methods
+    def locate(self, amplitudes, sigma, peak=None) -> Located:
+        """Locate pulses: ``amplitudes`` ``(..., 4)`` V, ``sigma`` their noise (broadcast),
+        ``peak`` the peak-sample values (for the saturation test; optional)."""
+        b, sig, s, sign, reason, sat_ch = self._screen(amplitudes, sigma, peak)
+        ok = reason == OK
+        shape = reason.shape
+        b = b.reshape(-1, 4)
+        sig = sig.reshape(-1, 4)
+        okf = ok.reshape(-1)
+        idx = np.flatnonzero(okf)
+        z = np.zeros(okf.size)
+        out = {k: z.copy() for k in ("x", "y", "vxx", "vxy", "vyy", "amp", "chi2")}
+        flags = np.zeros(okf.size, dtype=np.int16)
+        if idx.size:
+            bb, ss = b[idx], sig[idx]
+            if self.method in ("ratio", "ratio_approx", "ratio3"):
+                res = self._axes(bb, ss)
+            elif self.method == "isoline":
+                res = self._isoline(bb, ss)
+            else:
+                w = np.where(sat_ch.reshape(-1, 4)[idx], 0.0, 1.0 / (ss * ss))
+                res = self._ml(bb, ss, w)
+                flags[idx] |= np.where(sat_ch.reshape(-1, 4)[idx].any(axis=1), SAT_FIT, 0).astype(np.int16)
+            x, y, vxx, vxy, vyy, amp, chi2, fl = res
+            good = np.isfinite(x) & np.isfinite(y) & np.isfinite(vxx) & np.isfinite(vxy) & np.isfinite(vyy)
+            bad = idx[~good]
+            for k, v in zip(("x", "y", "vxx", "vxy", "vyy", "amp", "chi2"), (x, y, vxx, vxy, vyy, amp, chi2)):
+                out[k][idx] = np.where(good, v, 0.0)
+            flags[idx] |= fl.astype(np.int16)
+            okf = okf.copy()
+            okf[bad] = False
+            near = self.model.electrode_distance(out["x"][idx], out["y"][idx]) < self.near_radius
+            flags[idx] |= np.where(near, NEAR_ELECTRODE, 0).astype(np.int16)
+            rflat = reason.reshape(-1).copy()
+            rflat[bad] = TOO_SMALL  # (cannot happen with finite, screened input; never NaN out)
+            reason = rflat.reshape(shape)
+        sgn = sign.reshape(-1)
+        return Located(
+            x=out["x"].reshape(shape), y=out["y"].reshape(shape), vxx=out["vxx"].reshape(shape),
+            vxy=out["vxy"].reshape(shape), vyy=out["vyy"].reshape(shape),
+            amplitude=(out["amp"] * sgn).reshape(shape), reason=reason,
+            flags=np.where(reason == OK, flags.reshape(shape), 0), chi2=out["chi2"].reshape(shape))
+
+    def locate_one(self, amplitudes, sigma, peak=None, misfit: float = 0.0) -> Estimate:
+        """:meth:`locate` for one pulse, in plain Python floats (numpy's per-call
+        overhead, ~0.2 ms for this many small operations, would dominate). The same
+        model and arithmetic as the vectorised path, to round-off (tested).
+        ``misfit``: the detector's (flags ``overlap`` above ``misfit_max``)."""
+        est = _one(self, amplitudes, sigma, peak)
+        if est.reason == OK and misfit > self.misfit_max:
+            est = Estimate(est.x, est.y, est.cov, est.amplitude, est.reason, est.flags | OVERLAP, est.chi2)
+        return est
+
+    # per-axis ratio maps
+    def _axes(self, b, sig):
+        W, H = self.model.width, self.model.height
+        S = ((b[:, 0] + b[:, 1]) + b[:, 2]) + b[:, 3]
+        if self.method == "ratio3":
+            c = 1.0 / b
+            C = ((c[:, 0] + c[:, 1]) + c[:, 2]) + c[:, 3]
+            rx = (c[:, 2] + c[:, 3]) / C
+            ry = (c[:, 1] + c[:, 2]) / C
+            ex = np.array([0.0, 0.0, 1.0, 1.0])
+            ey = np.array([0.0, 1.0, 1.0, 0.0])
+            gx = -(ex - rx[:, None]) * c * c / C[:, None]
+            gy = -(ey - ry[:, None]) * c * c / C[:, None]
+        else:
+            rx = (b[:, 0] + b[:, 1]) / S
+            ry = (b[:, 0] + b[:, 3]) / S
+            ex = np.array([1.0, 1.0, 0.0, 0.0])
+            ey = np.array([1.0, 0.0, 0.0, 1.0])
+            gx = (ex - rx[:, None]) / S[:, None]
+            gy = (ey - ry[:, None]) / S[:, None]
+        v2 = sig * sig
+        crr = np.sum(v2 * gx * gx, axis=1), np.sum(v2 * gx * gy, axis=1), np.sum(v2 * gy * gy, axis=1)
+        cx, cy = self.curves
+        x, mx = cx(rx)
+        y, my = cy(ry)
+        off = (x < 0) | (x > W) | (y < 0) | (y > H)
+        return (np.clip(x, 0, W), np.clip(y, 0, H), crr[0] * mx * mx, crr[1] * mx * my, crr[2] * my * my, S,
+                np.zeros_like(S), np.where(off, OFF_PAD, 0))
+
+    def _ratio_cov(self, b, sig, S, rx, ry):
+        gx = (np.array([1.0, 1.0, 0.0, 0.0]) - rx[:, None]) / S[:, None]
+        gy = (np.array([1.0, 0.0, 0.0, 1.0]) - ry[:, None]) / S[:, None]
+        v2 = sig * sig
+        return np.sum(v2 * gx * gx, axis=1), np.sum(v2 * gx * gy, axis=1), np.sum(v2 * gy * gy, axis=1)
+
+    def _isoline(self, b, sig):
+        S = ((b[:, 0] + b[:, 1]) + b[:, 2]) + b[:, 3]
+        rx = (b[:, 0] + b[:, 1]) / S
+        ry = (b[:, 0] + b[:, 3]) / S
+        t = self.table.lookup(rx, ry)
+        cxx, cxy, cyy = self._ratio_cov(b, sig, S, rx, ry)
+        G = t[:, 3:7].reshape(-1, 2, 2)
+        Cr = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
+        C = G @ Cr @ np.transpose(G, (0, 2, 1))
+        off = t[:, 2] > self.off_k * np.sqrt((cxx + cyy) / 2) + 1e-9
+        W, H = self.model.width, self.model.height
+        return (np.clip(t[:, 0], 0, W), np.clip(t[:, 1], 0, H), C[:, 0, 0], C[:, 0, 1], C[:, 1, 1], S,
+                np.zeros_like(S), np.where(off, OFF_PAD, 0))
+
+    def _ml(self, b, sig, w):
+        m = self.model
+        S = ((b[:, 0] + b[:, 1]) + b[:, 2]) + b[:, 3]
+        rx = (b[:, 0] + b[:, 1]) / S
+        ry = (b[:, 0] + b[:, 3]) / S
+        t = self.table.lookup(rx, ry)
+        cxx, cxy, cyy = self._ratio_cov(b, sig, S, rx, ry)
+        off = t[:, 2] > self.off_k * np.sqrt((cxx + cyy) / 2) + 1e-9
+        x, y = t[:, 0].copy(), t[:, 1].copy()
+        g00, g01, g10, g11 = t[:, 3], t[:, 4], t[:, 5], t[:, 6]
+        sxx = g00 * g00 * cxx + 2 * g00 * g01 * cxy + g01 * g01 * cyy
+        syy = g10 * g10 * cxx + 2 * g10 * g11 * cxy + g11 * g11 * cyy
+        tol = np.maximum(self.tolerance, 0.01 * np.sqrt(np.maximum(np.minimum(sxx, syy), 0.0)))
+        partial = np.flatnonzero(np.any(w == 0, axis=1))
+        if partial.size:
+            # a railed channel spoils the ratios the table would start from:
+            # start these at the best point of a coarse grid instead
+            x[partial], y[partial] = self._grid_start(b[partial], w[partial])
+
+        def fit_amp(f):
+            # the pulse size for a given split has a closed form (weighted LS)
+            return np.sum(w * b * f, axis=1) / np.maximum(np.sum(w * f * f, axis=1), 1e-300)
+
+        f, fx, fy = m.evaluate(x, y)
+        A = fit_amp(f)
+        r = b - A[:, None] * f
+        cost = np.sum(w * r * r, axis=1)
+        active = np.ones(x.size, dtype=bool)
+        for _ in range(self.iterations):
+            ia = np.flatnonzero(active)
+            if not ia.size:
+                break
+            fa, fxa, fya, Aa, wa, ra = f[ia], fx[ia], fy[ia], A[ia], w[ia], r[ia]
+            J = np.stack([Aa[:, None] * fxa, Aa[:, None] * fya, fa], axis=-1)  # (n, 4, 3)
+            Hm = np.einsum("nka,nk,nkb->nab", J, wa, J)
+            g = np.einsum("nka,nk,nk->na", J, wa, ra)
+            Hm = Hm + 1e-12 * np.trace(Hm, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+            d = np.linalg.solve(Hm, g[..., None])[..., 0]
+            step = d[:, :2]
+            sl = np.hypot(step[:, 0], step[:, 1])
+            small = sl < tol[ia]  # converged: no need to try the step
+            active[ia[small]] = False
+            if small.all():
+                break
+            keep = ~small
+            ia, step, sl = ia[keep], step[keep], sl[keep]
+            wa = wa[keep]
+            step = step * np.minimum(1.0, 10.0 / np.maximum(sl, 1e-300))[:, None]
+            done = np.zeros(ia.size, dtype=bool)
+            accepted = np.zeros(ia.size, dtype=bool)
+            for _h in range(4):  # step halving until the cost drops
+                xn, yn = x[ia] + step[:, 0], y[ia] + step[:, 1]
+                fn, fxn, fyn = m.evaluate(xn, yn)
+                An = fit_amp_w(wa, b[ia], fn)
+                rn = b[ia] - An[:, None] * fn
+                cn = np.sum(wa * rn * rn, axis=1)
+                take = (cn <= cost[ia]) & ~accepted
+                if take.any():
+                    k = ia[take]
+                    x[k], y[k] = xn[take], yn[take]
+                    f[k], fx[k], fy[k] = fn[take], fxn[take], fyn[take]
+                    A[k], r[k], cost[k] = An[take], rn[take], cn[take]
+                    accepted |= take
+                if accepted.all():
+                    break
+                step = step * 0.5
+            conv = (np.hypot(step[:, 0], step[:, 1]) < tol[ia]) | ~accepted
+            done |= conv
+            active[ia[done]] = False
+        xf, yf, _, _ = m.fold(x, y)
+        f, fx, fy = m.evaluate(xf, yf)
+        A = fit_amp(f)
+        J = np.stack([A[:, None] * fx, A[:, None] * fy, f], axis=-1)
+        info = np.einsum("nka,nk,nkb->nab", J, w, J)
+        info = info + 1e-15 * np.trace(info, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+        C = np.linalg.inv(info)
+        r = b - A[:, None] * f
+        chi2 = np.sum(w * r * r, axis=1)
+        poor = chi2 > self.chi2_max
+        fl = np.where(off, OFF_PAD, 0) | np.where(poor, POOR_FIT, 0)
+        return xf, yf, C[:, 0, 0], C[:, 0, 1], C[:, 1, 1], A, chi2, fl
+
+
+def _grid_points(model: ForwardModel, n: int = 41):
+    g = np.linspace(0.0, 1.0, n)
+    X, Y = np.meshgrid(g * model.width, g * model.height, indexing="ij")
+    X, Y = X.ravel(), Y.ravel()
+    return X, Y, model.fractions(X, Y)
+
+
+def _grid_start(self, b, w):
+    X, Y, F = _grid_points(self.model)
+    # profiled cost over the grid: min_A sum w (b - A f)^2 = sum w b^2 - (sum w b f)^2 / sum w f^2
+    num = np.einsum("nk,gk->ng", w * b, F)
+    den = np.einsum("nk,gk->ng", w, F * F)
+    k = np.argmax(num * num / np.maximum(den, 1e-300), axis=1)
+    return X[k], Y[k]
+
+
+TouchLocator._grid_start = _grid_start
+
+
+def fit_amp_w(w, b, f):
+    return np.sum(w * b * f, axis=1) / np.maximum(np.sum(w * f * f, axis=1), 1e-300)
+
+
+_TABLES: dict[tuple[int, int], tuple[ForwardModel, IsolineTable]] = {}
+
+
+def _table(model: ForwardModel, n: int) -> IsolineTable:
+    """Tables are built once per (model, resolution) and shared (read-only)."""
+    key = (id(model), int(n))
+    got = _TABLES.get(key)
+    if got is None or got[0] is not model:
+        if len(_TABLES) >= 16:
+            _TABLES.pop(next(iter(_TABLES)))
+        got = (model, IsolineTable(model, n))
+        _TABLES[key] = got
+    return got[1]
+
+
+# ------------------------------------------------------------------ scalar path
+
+
+def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
+    # (written out for four channels: this runs once per spike in the stage)
+    a0, a1, a2, a3 = (float(v) for v in amplitudes)
+    if isinstance(sigma, (int, float)):
+        s0 = s1 = s2 = s3 = float(sigma)
+    else:
+        sg = [float(v) for v in sigma]
+        s0, s1, s2, s3 = sg * 4 if len(sg) == 1 else sg
+    isf = math.isfinite
+    if not (isf(a0) and isf(a1) and isf(a2) and isf(a3) and isf(s0) and isf(s1) and isf(s2) and isf(s3)
+            and max(abs(a0), abs(a1), abs(a2), abs(a3), s0, s1, s2, s3) <= SANE and min(s0, s1, s2, s3) >= 0):
+        return _NONE[NON_FINITE]
+    s = ((a0 + a1) + a2) + a3
+    if abs(s) <= L.min_sum or abs(s) <= L.min_snr * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3):
+        return _NONE[TOO_SMALL]
+    sign = -1.0 if s < 0 else 1.0
+    b0, b1, b2, b3 = a0 * sign, a1 * sign, a2 * sign, a3 * sign
+    meth = L.method
+    if meth == "ml":
+        k = L.mixed_k
+        if b0 < -k * s0 or b1 < -k * s1 or b2 < -k * s2 or b3 < -k * s3:
+            return _NONE[SIGN_MIXED]
+    elif meth == "ratio3":
+        if b0 <= 0 or b1 <= 0 or b2 <= 0 or b3 <= 0:
+            return _NONE[SIGN_MIXED]
+    elif b0 < 0 or b1 < 0 or b2 < 0 or b3 < 0:
+        return _NONE[SIGN_MIXED]
+    sat = None
+    if L.saturation is not None:
+        lim = L.saturation
+        sat = [abs(a0) >= lim, abs(a1) >= lim, abs(a2) >= lim, abs(a3) >= lim]
+        if peak is not None and len(peak) == 4:
+            sat = [q or (isf(float(pk)) and abs(float(pk)) >= lim) for q, pk in zip(sat, peak)]
+        n_sat = sum(sat)
+        if n_sat > (1 if meth == "ml" else 0):
+            return _NONE[SATURATED]
+        if not n_sat:
+            sat = None
+        else:  # rare: the vectorised path's grid start (a railed channel spoils the table's)
+            return L.locate(np.array([[a0, a1, a2, a3]]), np.array([[s0, s1, s2, s3]]),
+                            None if peak is None or len(peak) != 4 else np.array([peak], dtype=np.float64)).one(0)
+    floor = 1e-9 * abs(s) + 1e-300
+    s0, s1, s2, s3 = max(s0, floor), max(s1, floor), max(s2, floor), max(s3, floor)
+    v0, v1, v2, v3 = s0 * s0, s1 * s1, s2 * s2, s3 * s3
+    S = abs(s)
+    m = L.model
+    W, H = m.width, m.height
+    flags = 0
+    chi2 = 0.0
+    amp = S
+    if meth == "ratio3":
+        c0, c1, c2, c3 = 1.0 / b0, 1.0 / b1, 1.0 / b2, 1.0 / b3
+        C = ((c0 + c1) + c2) + c3
+        rx, ry = (c2 + c3) / C, (c1 + c2) / C
+        # d r / d b_k = -(e_k - r) c_k^2 / C
+        q0, q1, q2, q3 = c0 * c0 / C, c1 * c1 / C, c2 * c2 / C, c3 * c3 / C
+        gx0, gx1, gx2, gx3 = rx * q0, rx * q1, (rx - 1.0) * q2, (rx - 1.0) * q3
+        gy0, gy1, gy2, gy3 = ry * q0, (ry - 1.0) * q1, (ry - 1.0) * q2, ry * q3
+    else:
+        rx, ry = (b0 + b1) / S, (b0 + b3) / S
+        gx0, gx1, gx2, gx3 = (1.0 - rx) / S, (1.0 - rx) / S, -rx / S, -rx / S
+        gy0, gy1, gy2, gy3 = (1.0 - ry) / S, -ry / S, -ry / S, (1.0 - ry) / S
+    cxx = v0 * gx0 * gx0 + v1 * gx1 * gx1 + v2 * gx2 * gx2 + v3 * gx3 * gx3
+    cxy = v0 * gx0 * gy0 + v1 * gx1 * gy1 + v2 * gx2 * gy2 + v3 * gx3 * gy3
+    cyy = v0 * gy0 * gy0 + v1 * gy1 * gy1 + v2 * gy2 * gy2 + v3 * gy3 * gy3
+    if L.curves is not None:
+        cx, cy = L.curves
+        x, mx = cx.one(rx)
+        y, my = cy.one(ry)
+        if x < 0 or x > W or y < 0 or y > H:
+            flags |= OFF_PAD
+        x, y = min(max(x, 0.0), W), min(max(y, 0.0), H)
+        cov = (cxx * mx * mx, cxy * mx * my, cyy * my * my)
+    else:
+        x, y, d, g00, g01, g10, g11 = _lookup_one(L.table, rx, ry)
+        if d > L.off_k * math.sqrt((cxx + cyy) / 2) + 1e-9:
+            flags |= OFF_PAD
+        x, y = min(max(x, 0.0), W), min(max(y, 0.0), H)
+        if meth == "isoline":
+            # G Cr G'
+            e00 = g00 * cxx + g01 * cxy
+            e01 = g00 * cxy + g01 * cyy
+            e10 = g10 * cxx + g11 * cxy
+            e11 = g10 * cxy + g11 * cyy
+            cov = (e00 * g00 + e01 * g01, e00 * g10 + e01 * g11, e10 * g10 + e11 * g11)
+        else:
+            w = [1.0 / v0, 1.0 / v1, 1.0 / v2, 1.0 / v3]
+            if sat is not None:
+                w = [0.0 if q else wk for q, wk in zip(sat, w)]
+                flags |= SAT_FIT
+            # stop iterating once a step is 1 % of the estimate's own sigma (the
+            # table's isoline covariance): the rest is far below the noise
+            sxx = g00 * g00 * cxx + 2 * g00 * g01 * cxy + g01 * g01 * cyy
+            syy = g10 * g10 * cxx + 2 * g10 * g11 * cxy + g11 * g11 * cyy
+            tol = max(L.tolerance, 0.01 * math.sqrt(max(min(sxx, syy), 0.0)))
+            x, y, amp, cov, chi2 = _ml_one(L, [b0, b1, b2, b3], w, x, y, tol)
+            if chi2 > L.chi2_max:
+                flags |= POOR_FIT
+    if not (isf(x) and isf(y) and isf(cov[0]) and isf(cov[1]) and isf(cov[2]) and isf(amp)):
+        return _NONE[TOO_SMALL]  # (cannot happen with screened input; never NaN out)
+    r = L.near_radius
+    for ex, ey in m.electrode_list:
+        if abs(x - ex) < r and abs(y - ey) < r and math.hypot(x - ex, y - ey) < r:
+            flags |= NEAR_ELECTRODE
+            break
+    return Estimate(x, y, cov, amp * sign, OK, flags, chi2)
+
+
+_NONE = {r: Estimate(0.0, 0.0, (0.0, 0.0, 0.0), 0.0, r, 0, 0.0) for r in range(len(REASONS))}
+
+
+def _lookup_one(T: IsolineTable, rx: float, ry: float) -> list[float]:
+    n = T.n
+    cx, cy = T.curves
+    u, _ = cx.one(rx)
+    v, _ = cy.one(ry)
+    fu = min(max((u - T.u0) / T.hu, 0.0), n - 1.0)
+    fv = min(max((v - T.v0) / T.hv, 0.0), n - 1.0)
+    i = min(int(fu), n - 2)
+    j = min(int(fv), n - 2)
+    a, b = fu - i, fv - j
+    rows = T.__dict__.get("_rows")
+    if rows is None:  # the table as Python lists, for the one-pulse path (built on first use)
+        rows = T.__dict__["_rows"] = T.table.reshape(n * n, 7).tolist()
+    k = i * n + j
+    c00, c10, c01, c11 = rows[k], rows[k + n], rows[k + 1], rows[k + n + 1]
+    w00, w10, w01, w11 = (1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b
+    out = [p * w00 + q * w10 + r * w01 + z * w11 for p, q, r, z in zip(c00, c10, c01, c11)]
+    out[2] = min(c00[2], c10[2], c01[2], c11[2])  # (see IsolineTable.lookup)
+    if u < T.u0 or u > T.u1 or v < T.v0 or v > T.v1:
+        out[2] += float(T._beyond(np.float64(u), np.float64(v), rx, ry))
+    return out
+
+
+def _eval_one(m: ForwardModel, x: float, y: float):
+    """(f, fx, fy) as lists of 4 at one point: :meth:`ForwardModel.evaluate` in Python."""
+    W, H = m.width, m.height
+    x = x % (2 * W)
+    y = y % (2 * H)
+    sx = sy = 1.0
+    if x > W:
+        x, sx = 2 * W - x, -1.0
+    if y > H:
+        y, sy = 2 * H - y, -1.0
+    nx, ny = m.nodes
+    gx, gy = x / m.dx, y / m.dy
+    i = min(max(int(gx), 0), nx - 2)
+    j = min(max(int(gy), 0), ny - 2)
+    u, v = gx - i, gy - j
+    # the cell's coefficients as Python lists (converting them costs more than the
+    # arithmetic; touches come back to the same few cells, so keep some)
+    cache = m.__dict__.setdefault("_cells", {})
+    C = cache.get((i, j))
+    if C is None:
+        if len(cache) >= 4096:
+            cache.clear()
+        C = cache[(i, j)] = m._coef[i, j].tolist()
+    kx, ky = sx / m.dx, sy / m.dy
+    f, fx, fy = [], [], []
+    for c in C:
+        cv = [r[0] + v * (r[1] + v * (r[2] + v * r[3])) for r in c]
+        dv = [r[1] + v * (2.0 * r[2] + 3.0 * v * r[3]) for r in c]
+        f.append(cv[0] + u * (cv[1] + u * (cv[2] + u * cv[3])))
+        fx.append((cv[1] + u * (2.0 * cv[2] + 3.0 * u * cv[3])) * kx)
+        fy.append((dv[0] + u * (dv[1] + u * (dv[2] + u * dv[3]))) * ky)
+    return f, fx, fy
+
+
+def _solve3(Hm, g):
+    """Solve the symmetric 3x3 system by Cramer's rule (well conditioned here: damped)."""
+    (a, b, c), (_, e, f_), (_, _, i) = Hm
+    d_ = b
+    g_ = c
+    h = f_
+    det = a * (e * i - f_ * h) - b * (d_ * i - f_ * g_) + c * (d_ * h - e * g_)
+    if det == 0 or not math.isfinite(det):
+        return None
+    inv = [[(e * i - f_ * h) / det, (c * h - b * i) / det, (b * f_ - c * e) / det],
+           [(f_ * g_ - d_ * i) / det, (a * i - c * g_) / det, (c * d_ - a * f_) / det],
+           [(d_ * h - e * g_) / det, (b * g_ - a * h) / det, (a * e - b * d_) / det]]
+    if g is None:
+        return inv
+    return [inv[r][0] * g[0] + inv[r][1] * g[1] + inv[r][2] * g[2] for r in range(3)]
+
+
+def _normal(b, w, A, f, fx, fy):
+    """(H, g, cost): Gauss-Newton's normal equations for (x, y, A)."""
+    h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = cost = 0.0
+    for k in range(4):
+        wk = w[k]
+        fk = f[k]
+        r = b[k] - A * fk
+        jx = A * fx[k]
+        jy = A * fy[k]
+        wr = wk * r
+        cost += wr * r
+        g0 += wr * jx
+        g1 += wr * jy
+        g2 += wr * fk
+        wx = wk * jx
+        wy = wk * jy
+        h00 += wx * jx
+        h01 += wx * jy
+        h02 += wx * fk
+        h11 += wy * jy
+        h12 += wy * fk
+        h22 += wk * fk * fk
+    return [[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]], [g0, g1, g2], cost
+
+
+def _amp(b, w, f):
+    num = sum(wk * bk * fk for wk, bk, fk in zip(w, b, f))
+    den = sum(wk * fk * fk for wk, fk in zip(w, f))
+    return num / den if den > 0 else 0.0
+
+
+def _ml_one(L: TouchLocator, b, w, x, y, tol: float):
+    m = L.model
+    f, fx, fy = _eval_one(m, x, y)
+    A = _amp(b, w, f)
+    Hm, g, cost = _normal(b, w, A, f, fx, fy)
+    for _ in range(L.iterations):
+        tr = Hm[0][0] + Hm[1][1] + Hm[2][2]
+        Hd = [[Hm[p][q] + (1e-12 * tr if p == q else 0.0) for q in range(3)] for p in range(3)]
+        d = _solve3(Hd, g)
+        if d is None:
+            break
+        sx_, sy_ = d[0], d[1]
+        sl = math.hypot(sx_, sy_)
+        if sl < tol:
+            break  # converged: the step would not move it measurably
+        if sl > 10.0:
+            sx_, sy_ = sx_ * 10.0 / sl, sy_ * 10.0 / sl
+        accepted = False
+        for _h in range(4):
+            xn, yn = x + sx_, y + sy_
+            fn, fxn, fyn = _eval_one(m, xn, yn)
+            An = _amp(b, w, fn)
+            Hn, gn, cn = _normal(b, w, An, fn, fxn, fyn)
+            if cn <= cost:
+                x, y, f, fx, fy, A, Hm, g, cost = xn, yn, fn, fxn, fyn, An, Hn, gn, cn
+                accepted = True
+                break
+            sx_, sy_ = sx_ * 0.5, sy_ * 0.5
+        if not accepted or math.hypot(sx_, sy_) < tol:
+            break
+    W, H = m.width, m.height
+    if not (0.0 <= x <= W and 0.0 <= y <= H):
+        x = x % (2 * W)
+        y = y % (2 * H)
+        x = 2 * W - x if x > W else x
+        y = 2 * H - y if y > H else y
+        f, fx, fy = _eval_one(m, x, y)
+        A = _amp(b, w, f)
+        Hm, _, cost = _normal(b, w, A, f, fx, fy)
+    tr = Hm[0][0] + Hm[1][1] + Hm[2][2]
+    Hm = [[Hm[p][q] + (1e-15 * tr if p == q else 0.0) for q in range(3)] for p in range(3)]
+    C = _solve3(Hm, None)
+    if C is None:
+        return x, y, A, (float("inf"),) * 3, cost
+    return x, y, A, (C[0][0], C[0][1], C[1][1]), cost

@@ -1,0 +1,98 @@
+"""Tracker stage: touches -> finger tracks (stable ids, speed) and swipes.
+
+A thin adapter over :class:`bioai2d.locate.tracker.Tracker` (see there for the
+Kalman filter, the gating and how a track ends). Outputs ``track`` (one
+:class:`~bioai2d.messages.Track` per touch of a confirmed track, and a last
+one with ``ended`` when it ends) and ``swipe`` (left/right/up/down for the
+touchpad scene). Touches flagged ``poor_fit`` (not one point's split) or
+``overlap`` (two fingers' pulses in one window: a position between them) are
+not tracked. The output depends only on the touches' sample indices, so it is
+the same for any block split; tracks still open at the end of a stream end
+in :meth:`flush`.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, ClassVar
+
+from pydantic import Field
+
+from bioai2d.errors import InputError
+from bioai2d.locate.speed import RateSpeed
+from bioai2d.locate.tracker import Tracker as _Kernel, TrackerConfig, TrackerState, TrackUpdate
+from bioai2d.messages import Message, Swipe, Touch, Track
+from bioai2d.stage import Emitted, StageContext, StageParams, Transform
+
+
+class Tracker(Transform):
+    description: ClassVar[str] = "finger tracks with stable ids, speed (positions and spike rate) and swipes"
+    inputs: ClassVar[dict[str, type[Message]]] = {"touch": Touch}
+    outputs: ClassVar[dict[str, type[Message]]] = {"track": Track, "swipe": Swipe}
+
+    class Params(StageParams):
+        gate: float = Field(16.0, gt=0, allow_inf_nan=False, description="chi^2 gate (2 dof) to join a track")
+        accel: float = Field(500.0, gt=0, allow_inf_nan=False, description="Kalman white acceleration (mm/s^2 rms)")
+        gap_ms: float = Field(300.0, gt=0, le=60000, allow_inf_nan=False,
+                              description="a track ends after this quiet gap (ms)")
+        min_hits: int = Field(3, ge=1, le=100, description="touches before a track is confirmed and published")
+        max_tracks: int = Field(16, ge=1, le=256, description="tracks held at once (tentative ones included)")
+        swipe_distance: float = Field(30.0, gt=0, allow_inf_nan=False, description="travel that makes a swipe (mm)")
+        swipe_ratio: float = Field(2.0, ge=1, allow_inf_nan=False, description="along / across travel for a swipe")
+        swipe_speed: float = Field(20.0, ge=0, allow_inf_nan=False, description="minimum mean swipe speed (mm/s)")
+        ignore_flags: tuple[str, ...] = Field(("poor_fit", "overlap"),
+                                              description="touches with any of these flags are not tracked")
+
+    params: Params
+
+    def __init__(self, params: StageParams, ctx: StageContext):
+        super().__init__(params, ctx)
+        p = self.params
+        self._cfg = TrackerConfig(gate=p.gate, accel=p.accel, gap=p.gap_ms * 1e-3, min_hits=p.min_hits,
+                                  max_tracks=p.max_tracks, swipe_distance=p.swipe_distance,
+                                  swipe_ratio=p.swipe_ratio, swipe_speed=p.swipe_speed)
+        self.kernel = _Kernel(self._cfg, RateSpeed.from_profile(ctx.profile))
+        self._rate: float | None = None
+        self.ignored = 0
+
+    def _track(self, u: TrackUpdate, rate: float) -> tuple[str, Message]:
+        return ("track", Track(index=u.index, rate=rate, id=u.id, x=u.x, y=u.y, vx=u.vx, vy=u.vy, speed=u.speed,
+                               rate_speed=u.rate_speed, pulse_rate=u.rate, n=u.n, sigma=u.sigma, ended=u.ended,
+                               held=u.held))
+
+    def process(self, port: str, msg: Message) -> Emitted:
+        if not isinstance(msg, Touch):
+            raise InputError(f"{self.ctx.node}: expected a Touch on {port!r}, got {type(msg).__name__}")
+        self._rate = msg.rate
+        if any(f in self.params.ignore_flags for f in msg.flags):
+            self.ignored += 1
+            return []
+        # the touch's own covariance (a locator without one: its sigma on both axes)
+        if msg.sigma_x > 0 or msg.sigma_y > 0:
+            cov = (msg.sigma_x ** 2, msg.cov_xy, msg.sigma_y ** 2)
+        else:
+            cov = (msg.sigma ** 2, 0.0, msg.sigma ** 2)
+        updates, swipes = self.kernel.update(msg.index, msg.rate, msg.x, msg.y, cov)
+        out: list[tuple[str, Message]] = [self._track(u, msg.rate) for u in updates]
+        out += [("swipe", Swipe(index=s.index, rate=msg.rate, id=s.id, direction=s.direction, dx=s.dx, dy=s.dy,
+                                speed=s.speed, start=s.start)) for s in swipes]
+        return out
+
+    def flush(self) -> Emitted:
+        if self._rate is None:
+            return []
+        return [self._track(u, self._rate) for u in self.kernel.flush(self._rate)]
+
+    def metrics(self) -> dict[str, float]:
+        st = self.kernel.state
+        return {"tracks_started": float(st.started), "tracks_confirmed": float(st.confirmed),
+                "tracks_open": float(len(st.tracks)), "touches_ignored": float(self.ignored + st.dropped)}
+
+    def state(self) -> Any:
+        return {"rate": self._rate, "kernel": copy.deepcopy(self.kernel.state), "ignored": self.ignored}
+
+    def restore(self, state: Any) -> None:
+        if isinstance(state, dict) and isinstance(state.get("kernel"), TrackerState):
+            self.kernel.state = copy.deepcopy(state["kernel"])
+            self._rate = state.get("rate")
+            self.ignored = int(state.get("ignored", 0))

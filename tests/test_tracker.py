@@ -1,0 +1,166 @@
+"""Tracker: two fingers at once keep their ids (parallel and crossing), tracks end after
+a quiet gap, swipes point the right way, a held press averages its pulses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bioai2d.locate.methods import TouchLocator
+from bioai2d.locate.model import model_for_film
+from bioai2d.locate.tracker import Tracker, TrackerConfig
+from bioai2d.messages import Swipe, Touch, Track
+from bioai2d.sensor.film import get_film
+from bioai2d.stage import StageContext
+from bioai2d_plugins.tracker import Tracker as TrackerStage
+
+RATE = 10000.0
+
+
+@pytest.fixture(scope="module")
+def loc():
+    film = get_film()
+    return film, TouchLocator(model_for_film(film), "ml")
+
+
+def _touches(loc, paths, speed, snr=300.0, pitch=2.0, seed=0):
+    """Interleaved pulses of fingers moving along ``paths`` (callables u -> (x, y)),
+    one pulse per ``pitch`` mm each, at random phases: (index, finger, x, y, cov)."""
+    film, L = loc
+    rng = np.random.default_rng(seed)
+    out = []
+    for f, path in enumerate(paths):
+        length = math.hypot(*np.subtract(path(1.0), path(0.0)))
+        n = int(length / pitch)
+        t0 = rng.uniform(0, pitch / speed)
+        for k in range(n):
+            u = k / n
+            # hairs fire at jittered times around the crossing of their cell
+            t = t0 + u * length / speed + rng.uniform(-0.2, 0.2) * pitch / speed
+            out.append((int(round(t * RATE)), f, *path(u)))
+    out.sort()
+    xy = np.array([(x, y) for _, _, x, y in out])
+    a = film.split(xy[:, 0], xy[:, 1]) + rng.normal(0, 1 / snr, (len(out), 4))
+    r = L.locate(a, 1 / snr)
+    return [(i, f, float(r.x[k]), float(r.y[k]), (float(r.vxx[k]), float(r.vxy[k]), float(r.vyy[k])), x, y)
+            for k, (i, f, x, y) in enumerate(out)]
+
+
+def _run(touches, cfg=TrackerConfig(), skip=lambda x, y: False):
+    """Run the tracker; ids_by_finger: the ids each finger's touches went to (those
+    at true positions where ``skip`` holds are left out of it)."""
+    tr = Tracker(cfg)
+    ids_by_finger: dict[int, set[int]] = {}
+    tracks, swipes = [], []
+    for i, f, x, y, cov, *true in touches:
+        ups, sw = tr.update(i, RATE, x, y, cov)
+        swipes += sw
+        for u in ups:
+            tracks.append(u)
+        live = [u for u in ups if not u.ended]
+        if live and not (true and skip(*true)):
+            ids_by_finger.setdefault(f, set()).add(live[-1].id)
+    tracks += tr.flush(RATE)
+    return ids_by_finger, tracks, swipes
+
+
+def test_two_parallel_fingers_are_two_tracks_with_stable_ids(loc):
+    paths = [lambda u: (15 + 70 * u, 40.0), lambda u: (15 + 70 * u, 62.0)]
+    touches = _touches(loc, paths, speed=60.0)
+    ids, tracks, _ = _run(touches)
+    assert ids[0] and ids[1] and len(ids[0]) == 1 and len(ids[1]) == 1 and ids[0] != ids[1]
+    ended = [t for t in tracks if t.ended]
+    assert sorted(t.id for t in ended) == sorted(ids[0] | ids[1])
+    for t in (t for t in tracks if not t.ended):
+        y_true = 40.0 if t.id in ids[0] else 62.0
+        assert abs(t.y - y_true) < 6.0
+
+
+def test_two_crossing_fingers_keep_their_ids_through_the_crossing(loc):
+    # an X: one finger down-left to up-right, the other up-left to down-right
+    paths = [lambda u: (15 + 70 * u, 20 + 60 * u), lambda u: (15 + 70 * u, 80 - 60 * u)]
+    # where the fingers meet, a pulse could come from either: which track it joins
+    # there is a coin toss; what matters is that each finger keeps its id beyond
+    near_crossing = lambda x, y: math.hypot(x - 50.0, y - 50.0) < 6.0  # noqa: E731
+    swaps = 0
+    for seed in range(10):
+        touches = _touches(loc, paths, speed=80.0, seed=seed)
+        ids, tracks, _ = _run(touches, skip=near_crossing)
+        swaps += len(ids[0]) != 1 or len(ids[1]) != 1 or ids[0] == ids[1]
+        assert len({t.id for t in tracks}) == 2  # never a third track
+    # the constant-velocity prediction carries both tracks through the crossing;
+    # at SNR 300 (1.5 mm per pulse) about 1 crossing in 20 still swaps the two
+    # (measured over 20 seeds; at accel 3000 it is 1 in 2)
+    assert swaps <= 1
+
+
+def test_a_track_ends_after_a_quiet_gap(loc):
+    cfg = TrackerConfig(gap=0.2)
+    p = [lambda u: (30 + 40 * u, 50.0)]
+    first = _touches(loc, p, speed=50.0, seed=4)
+    last_index = first[-1][0]
+    later = [(i + last_index + int(0.5 * RATE), f, x, y, cov) for i, f, x, y, cov, *_ in _touches(loc, p, 50.0, seed=5)]
+    ids, tracks, _ = _run(first + later, cfg)
+    assert len(ids[0]) == 2  # the same finger after 0.5 s is a new contact
+    ends = sorted((t for t in tracks if t.ended), key=lambda t: t.index)
+    assert ends[0].index == last_index + int(math.ceil(0.2 * RATE))  # when the gap expired, not when noticed
+
+
+@pytest.mark.parametrize("direction, path", [
+    ("right", lambda u: (15 + 70 * u, 50.0)), ("left", lambda u: (85 - 70 * u, 45.0)),
+    ("up", lambda u: (50.0, 15 + 70 * u)), ("down", lambda u: (55.0, 85 - 70 * u)),
+])
+def test_swipes_point_the_way_the_finger_went(loc, direction, path):
+    _, _, swipes = _run(_touches(loc, [path], speed=100.0, seed=6))
+    assert [s.direction for s in swipes] == [direction]
+
+
+def test_a_back_and_forth_stroke_swipes_both_ways_and_a_diagonal_not_at_all(loc):
+    there = _touches(loc, [lambda u: (15 + 70 * u, 50.0)], speed=100.0, seed=7)
+    end = there[-1][0]
+    back = [(i + end + 300, f, x, y, cov) for i, f, x, y, cov, *_ in
+            _touches(loc, [lambda u: (85 - 70 * u, 50.0)], speed=100.0, seed=8)]
+    ids, _, swipes = _run(there + back)
+    assert [s.direction for s in swipes] == ["right", "left"]
+    _, _, diag = _run(_touches(loc, [lambda u: (15 + 70 * u, 15 + 70 * u)], speed=100.0, seed=9))
+    assert diag == []
+
+
+def test_a_held_press_averages_its_pulses(loc):
+    film, L = loc
+    rng = np.random.default_rng(10)
+    errs = {1: [], 16: []}
+    for trial in range(40):
+        x0, y0 = rng.uniform(25, 75, 2)
+        a = film.split(np.full(16, x0), np.full(16, y0)) + rng.normal(0, 1 / 300, (16, 4))
+        r = L.locate(a, 1 / 300)
+        tr = Tracker(TrackerConfig(min_hits=1))
+        for k in range(16):
+            ups, _ = tr.update(k * 500, RATE, float(r.x[k]), float(r.y[k]), (float(r.vxx[k]), float(r.vxy[k]),
+                                                                             float(r.vyy[k])))
+        errs[1].append((r.x[0] - x0) ** 2 + (r.y[0] - y0) ** 2)
+        errs[16].append((ups[-1].x - x0) ** 2 + (ups[-1].y - y0) ** 2)
+        assert ups[-1].held
+    # 16 pulses: ~1/4 of one pulse's error (sqrt 16), with room for sampling noise
+    assert math.sqrt(np.mean(errs[16])) < 0.45 * math.sqrt(np.mean(errs[1]))
+
+
+def test_stage_publishes_tracks_and_swipes_and_ignores_overlaps(loc):
+    st = TrackerStage(TrackerStage.Params(), StageContext(node="tracker"))
+    out = []
+    for i, f, x, y, cov, *_ in _touches(loc, [lambda u: (15 + 70 * u, 50.0)], speed=100.0, seed=11):
+        t = Touch(index=i, rate=RATE, x=x, y=y, sigma=1.0, sigma_x=math.sqrt(cov[0]), sigma_y=math.sqrt(cov[2]),
+                  cov_xy=cov[1])
+        out += list(st.process("touch", t))
+    out += list(st.process("touch", Touch(index=10 ** 6, rate=RATE, x=50, y=50, sigma=1.0, flags=("overlap",))))
+    out += list(st.flush())
+    tracks = [m for p, m in out if p == "track"]
+    swipes = [m for p, m in out if p == "swipe"]
+    assert all(isinstance(m, Track) for m in tracks) and {m.id for m in tracks} == {1}
+    assert tracks[-1].ended and 60 < tracks[-2].speed < 140
+    assert [s.direction for s in swipes] == ["right"] and isinstance(swipes[0], Swipe)
+    assert st.ignored == 1 and st.metrics()["tracks_confirmed"] == 1.0
+    ev = tracks[0].to_event()
+    assert {"id", "x", "y", "vx", "vy", "speed", "n"} <= set(ev)
