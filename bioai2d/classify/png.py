@@ -1,4 +1,4 @@
-"""A tiny PNG writer (stdlib zlib) and a confusion-matrix picture with a 5x7 pixel font.
+"""A confusion-matrix picture with a 5x7 pixel font (written by bioai2d.png).
 
 matplotlib would be ~40 MB of dependencies for a grid of shaded squares and
 a few labels; ``bioai2d eval`` runs with the runtime dependencies only (no
@@ -7,11 +7,11 @@ torch, no matplotlib), so it draws its own. The PNG is 8-bit RGB, one IDAT.
 
 from __future__ import annotations
 
-import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
+
+from ..png import write_png
 
 # 5x7 glyphs, one string of 7 rows of 5 bits per character (1 = ink).
 _FONT = {
@@ -42,22 +42,6 @@ _FONT = {
 }
 _GLYPHS = {c: np.array([[ch == "1" for ch in row] for row in rows.split()], dtype=bool)
            for c, rows in _FONT.items() if rows}
-
-
-def write_png(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an (h, w, 3) uint8 image."""
-    a = np.ascontiguousarray(rgb, dtype=np.uint8)
-    h, w, _ = a.shape
-    raw = b"".join(b"\x00" + a[y].tobytes() for y in range(h))
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-           + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
-    path = Path(path)
-    path.write_bytes(png)
-    return path
 
 
 def text(img: np.ndarray, x: int, y: int, s: str, color=(0, 0, 0), scale: int = 1, vertical: bool = False) -> None:

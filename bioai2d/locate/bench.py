@@ -329,16 +329,19 @@ def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128,
                 r = evaluate(loc, film, model, snr, grid, trials, rng)
                 results[("uniform", name, table, snr)] = r
                 _print_row(name, table, snr, r)
-                if snr == 300.0 and name in ("ml", "isoline") and table in ("128", "-"):
+                if snr == 300.0 and name in ("ml", "isoline") and (table in ("128", "-") or name not in maps):
                     maps[name] = r
             print()
         ml = [results[("uniform", "ml", "128", s)] for s in snrs if s >= 300]
-        iso = [results[("uniform", "isoline", "128", s)] for s in snrs if s >= 300]
+        # isoline at 128 (the stage's default table) if benched, else the finest table asked for
+        iso_t = "128" if ("uniform", "isoline", "128", snrs[0]) in results else max(
+            (t for (_, n, t, _) in results if n == "isoline"), key=int, default="128")
+        iso = [results[("uniform", "isoline", iso_t, s)] for s in snrs if s >= 300]
         if ml:
             print("targets (uniform, interior; SNR >= 300):")
             for s, m_, i_ in zip([s for s in snrs if s >= 300], ml, iso):
                 print(f"  SNR {s:5.0f}: ml RMSE/CRLB {m_['rmse_crlb_in']:.3f} (worst position {m_['worst_in']:.2f}, "
-                      f"{100 * m_['within_1p1_in']:.0f}% of positions within 1.1x); isoline/128 "
+                      f"{100 * m_['within_1p1_in']:.0f}% of positions within 1.1x); isoline/{iso_t} "
                       f"{i_['rmse_crlb_in']:.3f} (worst {i_['worst_in']:.2f}); speed ml/isoline "
                       f"{m_['us'] / i_['us']:.1f}x per spike, {m_['batch_us'] / i_['batch_us']:.1f}x batched")
         print()
@@ -399,7 +402,8 @@ def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128,
               f"{e['peak_rmse']:.2f} mm")
         print()
     if png and maps:
-        from .png import panels, write_png
+        from ..png import write_png
+        from .png import panels
 
         order = [k for k in ("ml", "isoline", "ml_cal") if k in maps]
         imgs = [maps[order[0]]["pos_crlb"]] + [maps[k]["pos_rmse"] for k in order]
