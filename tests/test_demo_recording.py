@@ -21,32 +21,11 @@ from bioai2d_plugins.bandpass import Bandpass
 from bioai2d_plugins.locator import Locator
 from bioai2d_plugins.spikes import SpikeDetector
 
-from bioai2d.dsp.bandpass import BandpassFilter
-from bioai2d.sensor.demo_recording import ricker
+from pulse_match import filter_lag, match
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _filter_lag(rec) -> int:
-    """Where the bandpassed pulse peaks relative to the raw pulse's peak (samples)."""
-    offs = np.arange(-200, 400)
-    raw = ricker(offs / rec.rate, 0.6e-3)
-    y = BandpassFilter(rec.rate).process(raw[:, None])[:, 0]
-    return int(offs[np.argmax(np.abs(y))] - offs[np.argmax(np.abs(raw))])
-
-
-def match(truth_idx: np.ndarray, got_idx: np.ndarray, tol: int):
-    """Greedy one-to-one matching in time order; returns (pairs, recall, precision)."""
-    pairs, used = [], set()
-    for k, t in enumerate(truth_idx):
-        j = int(np.searchsorted(got_idx, t - tol))
-        while j < got_idx.size and got_idx[j] <= t + tol:
-            if j not in used:
-                used.add(j)
-                pairs.append((k, j))
-                break
-            j += 1
-    return pairs, len(pairs) / max(1, truth_idx.size), len(pairs) / max(1, got_idx.size)
 
 
 @functools.lru_cache(maxsize=1)
@@ -175,7 +154,7 @@ def test_locator_on_the_demo_touches():
     rec, touches = _touches()
     film = get_film()
     amap = RatioMap.from_film(film)
-    lag = _filter_lag(rec)
+    lag = filter_lag(rec)
     got = np.array([t.index for t in touches])
     pairs, recall, precision = match(rec.truth_index + lag, got, int(1.5e-3 * rec.rate))
     assert recall >= 0.98 and precision >= 0.98

@@ -10,7 +10,7 @@ import pydantic
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from bioai2d.dsp.bandpass import BandpassFilter
+from pulse_match import filter_lag, match
 from bioai2d.dsp.spikes import DetectorConfig, SpikeDetector
 from bioai2d.errors import ConfigError, InputError
 from bioai2d.messages import SampleBlock, Spike
@@ -296,33 +296,11 @@ def _demo_events():
     return rec, spikes
 
 
-def _filter_lag(rec) -> int:
-    """Where the bandpassed pulse peaks relative to the raw pulse's peak (samples)."""
-    offs = np.arange(-200, 400)
-    raw = ricker(offs / rec.rate, 0.6e-3)
-    y = BandpassFilter(rec.rate).process(np.column_stack([raw] * 1))[:, 0]
-    return int(offs[np.argmax(np.abs(y))] - offs[np.argmax(np.abs(raw))])
-
-
-def match(truth_idx: np.ndarray, got_idx: np.ndarray, tol: int):
-    """Greedy one-to-one matching in time order; returns (pairs, recall, precision)."""
-    pairs, used = [], set()
-    for k, t in enumerate(truth_idx):
-        j = int(np.searchsorted(got_idx, t - tol))
-        while j < got_idx.size and got_idx[j] <= t + tol:
-            if j not in used:
-                used.add(j)
-                pairs.append((k, j))
-                break
-            j += 1
-    recall = len(pairs) / max(1, truth_idx.size)
-    precision = len(pairs) / max(1, got_idx.size)
-    return pairs, recall, precision
 
 
 def test_detector_finds_the_demo_recordings_pulses():
     rec, spikes = _demo_events()
-    lag = _filter_lag(rec)
+    lag = filter_lag(rec)
     assert 0 <= lag <= 20  # the causal bandpass delays the peak by ~1 ms
     got = np.array([s.index for s in spikes])
     tol = int(round(1.5e-3 * rec.rate))  # +-1.5 ms around the delayed true peak
