@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -18,6 +16,7 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
 from bioai2d.sensor.demo_recording import generate
+from scenes import write_replay_scene
 
 REPO = Path(__file__).resolve().parent.parent
 BIN = [sys.executable, "-m", "bioai2d.cli"]
@@ -148,31 +147,10 @@ def test_plugins_lists_ports_and_params():
 # ------------------------------------------------------------------- live
 
 
-def scene(tmp_path, csv, *, speed, loop, order=4, extra="", watch=False):
-    text = textwrap.dedent(f"""\
-        nodes:
-          source:
-            plugin: replay
-            params: {{path: {csv}, speed: {speed}, loop: {str(loop).lower()}, block: 0.01}}
-          filter:
-            plugin: bandpass
-            inputs: {{samples: source.samples}}
-            params: {{order: {order}}}
-          spikes:
-            plugin: spike_detector
-            inputs: {{samples: filter.filtered}}
-          locator:
-            plugin: locator
-            inputs: {{spike: spikes.spike}}
-          ws:
-            plugin: websocket
-            inputs: {{events: [locator.touch, spikes.spike]}}
-            params: {{port: 0, port_file: ws.port{extra}}}
-        runtime: {{watch: {str(watch).lower()}, watch_interval: 0.2}}
-        """)
-    p = tmp_path / "live.yaml"
-    p.write_text(text)
-    return p
+def scene(tmp_path, csv, *, speed, loop, order=4, watch=False):
+    return write_replay_scene(tmp_path / "live.yaml", csv, speed=speed, loop=loop, order=order,
+                              events=("locator.touch", "spikes.spike"),
+                              runtime=f"watch: {str(watch).lower()}, watch_interval: 0.2")
 
 
 class Daemon:

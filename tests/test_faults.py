@@ -18,7 +18,6 @@ import math
 import os
 import resource
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -38,6 +37,7 @@ from bioai2d.runtime import Runtime
 from bioai2d.sensor.demo_recording import generate
 from bioai2d.stage import StageContext
 from bioai2d_plugins.websocket import WebsocketSink
+from scenes import write_replay_scene
 from stages import Collect, SplitSource
 from test_e2e import Daemon, recv_json, subscribe
 from test_websocket_sink import raw_client_that_never_reads
@@ -157,30 +157,9 @@ async def test_nan_inf_and_huge_input_values_are_repaired_and_never_reach_the_to
 
 
 def live_scene(tmp_path, csv, *, order=4, extra_nodes="", watch=True, speed=1.0):
-    p = tmp_path / "live.yaml"
-    p.write_text(textwrap.dedent(f"""\
-        nodes:
-          source:
-            plugin: replay
-            params: {{path: {csv}, speed: {speed}, loop: true, block: 0.01}}
-          filter:
-            plugin: bandpass
-            inputs: {{samples: source.samples}}
-            params: {{order: {order}}}
-          spikes:
-            plugin: spike_detector
-            inputs: {{samples: filter.filtered}}
-          locator:
-            plugin: locator
-            inputs: {{spike: spikes.spike}}
-          ws:
-            plugin: websocket
-            inputs: {{events: [locator.touch]}}
-            params: {{port: 0, port_file: ws.port}}
-        """) + textwrap.indent(textwrap.dedent(extra_nodes), "  ") + textwrap.dedent(f"""\
-        runtime: {{watch: {str(watch).lower()}, watch_interval: 0.1, backoff_initial: 0.05, backoff_max: 0.2}}
-        """))
-    return p
+    return write_replay_scene(
+        tmp_path / "live.yaml", csv, speed=speed, order=order, extra_nodes=extra_nodes,
+        runtime=f"watch: {str(watch).lower()}, watch_interval: 0.1, backoff_initial: 0.05, backoff_max: 0.2")
 
 
 async def test_config_made_invalid_while_running_keeps_the_old_graph(tmp_path, rec_csv):

@@ -21,6 +21,7 @@ from bioai2d.recording.interchange import convert
 from bioai2d.sensor.demo_recording import generate
 from bioai2d.stage import StageContext
 from bioai2d_plugins.replay import ReplaySource
+from scenes import write_replay_scene
 
 RATE = 1000.0
 
@@ -205,24 +206,11 @@ def test_bad_sidecar_is_named_with_its_line(tmp_path: Path, capsys) -> None:
 # ------------------------------------------------------- process, record
 
 
-SCENE = """\
-nodes:
-  source:
-    plugin: replay
-    params: {{path: {path}, speed: 0, block: 0.01}}
-  filter:
-    plugin: bandpass
-    inputs: {{samples: source.samples}}
-  spikes:
-    plugin: spike_detector
-    inputs: {{samples: filter.filtered}}
-  locator:
-    plugin: locator
-    inputs: {{spike: spikes.spike}}
-  out:
-    plugin: jsonl
-    inputs: {{events: [locator.touch, spikes.spike]}}
-    params: {{path: live.jsonl}}
+SCENE_SINK = """\
+out:
+  plugin: jsonl
+  inputs: {{events: [{events}]}}
+  params: {{path: live.jsonl}}
 """
 
 
@@ -230,7 +218,8 @@ nodes:
 def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("demo")
     generate(duration=3.0, seed=11).write(d / "demo.csv")
-    (d / "scene.yaml").write_text(SCENE.format(path="demo.csv"))
+    write_replay_scene(d / "scene.yaml", "demo.csv", speed=0, loop=False, sink=SCENE_SINK,
+                       events=("locator.touch", "spikes.spike"))
     return d
 
 

@@ -25,6 +25,7 @@ import pytest
 
 from bioai2d import service
 from bioai2d.sensor.demo_recording import generate
+from scenes import write_replay_scene
 
 REPO = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
@@ -189,20 +190,7 @@ def recording(tmp_path_factory):
 
 
 def live_scene(tmp_path: Path, csv: Path, order: int = 4) -> Path:
-    p = tmp_path / "scene.yaml"
-    p.write_text(textwrap.dedent(f"""\
-        nodes:
-          source: {{plugin: replay, params: {{path: {csv}, speed: 1.0, loop: true, block: 0.01}}}}
-          filter: {{plugin: bandpass, inputs: {{samples: source.samples}}, params: {{order: {order}}}}}
-          spikes: {{plugin: spike_detector, inputs: {{samples: filter.filtered}}}}
-          locator: {{plugin: locator, inputs: {{spike: spikes.spike}}}}
-          ws:
-            plugin: websocket
-            inputs: {{events: [locator.touch]}}
-            params: {{port: 0, port_file: ws.port}}
-        runtime: {{watch: false, stats_interval: 0.2}}
-        """))
-    return p
+    return write_replay_scene(tmp_path / "scene.yaml", csv, order=order, runtime="watch: false, stats_interval: 0.2")
 
 
 def spawn(cmd: list[str], config: Path, listener: Listener, watchdog_usec: int | None = 200_000):
