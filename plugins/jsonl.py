@@ -30,20 +30,20 @@ from typing import IO, Any, ClassVar
 
 from pydantic import Field
 
-from bioai2d.errors import ConfigError, Problem, StageError, UserError
+from bioai2d.errors import StageError, UserError
 from bioai2d.messages import Message, encode_event
-from bioai2d.stage import Sink, StageContext, StageParams
+from bioai2d.stage import StageContext, StageParams
+
+from .filesink import FileSink, FileSinkParams
 
 
-class JsonlSink(Sink):
+class JsonlSink(FileSink):
     description: ClassVar[str] = "Write events as JSON lines to a file or stdout"
     inputs: ClassVar[dict[str, type[Message]]] = {"events": Message}
     outputs: ClassVar[dict[str, type[Message]]] = {}
 
-    class Params(StageParams):
+    class Params(FileSinkParams):
         path: str = Field(min_length=1, description='output file (relative to the config folder); "-" = stdout')
-        topics: list[str] | None = Field(None, description="topics to write; null = every wired topic")
-        status: bool = Field(False, description="also write the runtime's status messages")
         flush_interval: float = Field(0.1, ge=0, le=60, allow_inf_nan=False,
                                       description="seconds a written line may wait in the buffer; 0 = flush every line")
         append: bool = Field(False, description="append to an existing file instead of replacing it")
@@ -54,9 +54,6 @@ class JsonlSink(Sink):
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
         p = self.params
-        # An instance attribute shadowing the class default: the runtime asks the instance.
-        self.wants_status = bool(p.status)  # type: ignore[misc]
-        self._topics: frozenset[str] | None = frozenset(p.topics) if p.topics is not None else None
         self._path: Path | None = None if p.path == "-" else ctx.resolve(p.path)
         self._file: IO[str] | IO[bytes] | None = None
         self._buf: list[str] = []
@@ -91,26 +88,8 @@ class JsonlSink(Sink):
     # ----------------------------------------------------------------- setup
 
     def prepare(self) -> None:
-        if self._topics is not None and self.ctx.topics:
-            unknown = sorted(self._topics - set(self.ctx.topics))
-            if unknown:
-                self.ctx.log.warning("%s: topics %s are not wired into this sink (wired: %s)",
-                                     self.ctx.node, unknown, ", ".join(self.ctx.topics))
-        path = self._path
-        if path is None:
-            return
-        if path.is_dir():
-            raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: output path is a directory"))
-        parent = path.parent
-        while not parent.exists() and parent != parent.parent:
-            parent = parent.parent
-        if not parent.is_dir():
-            raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: {parent} is not a directory"))
-        if not os.access(parent if not path.exists() else path, os.W_OK):
-            raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: not writable"))
-
-    def demand(self) -> set[str] | None:
-        return set(self._topics) if self._topics is not None else None
+        if self._path is not None:
+            self.check_output(self._path, writable=True)
 
     async def start(self) -> None:
         if self._path is None:
@@ -155,7 +134,7 @@ class JsonlSink(Sink):
         if self._error is not None:
             exc, self._error = self._error, None
             raise StageError(f"{self.ctx.node}: writing {self._path or 'stdout'} failed: {exc}") from exc
-        if self._topics is not None and topic not in self._topics:
+        if not self.wants(topic):
             return
         self._append(encode_event(msg, topic))
         if self.params.flush_interval == 0 or self._size >= self.params.max_buffer:

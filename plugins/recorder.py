@@ -42,7 +42,9 @@ from pydantic import Field, field_validator
 from bioai2d.errors import ConfigError, Problem, UserError
 from bioai2d.messages import Message, SampleBlock
 from bioai2d.recording import EXTENSION, RecordingWriter
-from bioai2d.stage import Sink, StageContext, StageParams
+from bioai2d.stage import StageContext, StageParams
+
+from .filesink import FileSink, FileSinkParams
 
 #: Paths that a recorder of this process created: never replaced, whatever ``if_exists`` says.
 _CLAIMED: set[Path] = set()
@@ -52,17 +54,15 @@ def segment_path(base: Path, k: int) -> Path:
     return base if k == 0 else base.with_name(f"{base.stem}-{k}{base.suffix}")
 
 
-class RecorderSink(Sink):
+class RecorderSink(FileSink):
     description: ClassVar[str] = "Record samples and events, losslessly, into a native recording (.mcap)"
     inputs: ClassVar[dict[str, type[Message]]] = {"record": Message}
     outputs: ClassVar[dict[str, type[Message]]] = {}
 
-    class Params(StageParams):
+    class Params(FileSinkParams):
         path: str = Field(min_length=1, description="output .mcap file, relative to the config folder")
-        topics: list[str] | None = Field(None, description="topics to record; null = every wired topic")
         samples_topic: str = Field("samples", min_length=1,
                                    description="the topic whose sample blocks are the recording's samples")
-        status: bool = Field(False, description="also record the runtime's status messages")
         flush_interval: float = Field(0.1, gt=0, le=0.1, allow_inf_nan=False,
                                       description="seconds before what arrived is written (the crash-loss bound)")
         fsync_interval: float | None = Field(1.0, gt=0, allow_inf_nan=False,
@@ -87,8 +87,6 @@ class RecorderSink(Sink):
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
         p = self.params
-        self.wants_status = bool(p.status)  # type: ignore[misc]
-        self._topics = frozenset(p.topics) if p.topics is not None else None
         self.base = ctx.resolve(p.path)
         self.writer: RecordingWriter | None = None
         self.paths: list[Path] = []
@@ -115,25 +113,11 @@ class RecorderSink(Sink):
     # ----------------------------------------------------------------- setup
 
     def prepare(self) -> None:
-        if self._topics is not None and self.ctx.topics:
-            unknown = sorted(self._topics - set(self.ctx.topics))
-            if unknown:
-                self.ctx.log.warning("%s: topics %s are not wired into this recorder (wired: %s)",
-                                     self.ctx.node, unknown, ", ".join(self.ctx.topics))
         base = self.base
-        if base.is_dir():
-            raise ConfigError(Problem(str(base), 0, f"{self.ctx.node}: output path is a directory"))
+        self.check_output(base)
         if base.exists() and base not in _CLAIMED and self.params.if_exists == "error":
             raise ConfigError(Problem(str(base), 0, f"{self.ctx.node}: already exists (if_exists: error); "
                                                     "remove it or choose another path"))
-        parent = base.parent
-        while not parent.exists() and parent != parent.parent:
-            parent = parent.parent
-        if not parent.is_dir():
-            raise ConfigError(Problem(str(base), 0, f"{self.ctx.node}: {parent} is not a directory"))
-
-    def demand(self) -> set[str] | None:
-        return set(self._topics) if self._topics is not None else None
 
     def _profile(self, rate: float, channels: int) -> dict[str, Any]:
         prof = getattr(self.ctx, "profile", None)  # the sensor profile, where the runtime provides one
@@ -259,7 +243,7 @@ class RecorderSink(Sink):
             await self._flush(seal=True)
 
     async def consume(self, port: str, topic: str, msg: Message) -> None:
-        if self._topics is not None and topic not in self._topics:
+        if not self.wants(topic):
             return
         if self.dead or self.done.is_set():
             self.dropped += 1

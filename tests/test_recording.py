@@ -254,7 +254,14 @@ def test_corrupted_bytes_are_always_noticed(tmp_path: Path, caplog, reference, w
     # Every changed byte is caught: by a chunk CRC, the header's or the summary's
     # checksum, or MCAP's data-section CRC; the damage is at or before it.
     assert rec.damage is not None, f"flip at {spots} went unnoticed"
-    assert rec.damage.offset <= spots[0] or rec.damage.data_complete
+    # MCAP's own Header record (profile and library strings) has no checksum but
+    # the data section's, checked at the end: a flip there is located only when
+    # nothing else stops the reading first. Every other byte is located at once.
+    header_record_end = next(off for off, op, _b0, _b1 in mcap.iter_records(raw, len(mcap.MAGIC), len(raw))
+                             if op != mcap.OP_HEADER)
+    located = [s for s in spots if s >= header_record_end]
+    first = located[0] if located else spots[0]
+    assert rec.damage.offset <= first or rec.damage.data_complete
     assert len(warnings) == 1 and str(path) in warnings[0]
 
 
