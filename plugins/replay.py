@@ -19,13 +19,19 @@ successor given ``restore(state)`` continues from exactly there.
 The file is read by the reader registered for its extension in
 :data:`bioai2d.recording.READERS` (``.csv`` interchange, ``.mcap`` native), in
 ``prepare()``, so a missing or malformed recording is reported before anything
-runs. A damaged native recording plays up to the damage (the reader logs a
-warning naming the file and the byte where it stopped).
+runs. A damaged native recording plays what could be read (the reader logs a
+warning naming the file and the byte of the damage).
+
+Gaps: a native recording's gaps (samples missing in the stream it recorded, or
+chunks lost to damage) are played as they were: a block never spans a gap, and
+the block after one has ``gap_before`` set and its index past the missing
+samples, so every event keeps its time on the recording's clock.
 """
 
 from __future__ import annotations
 
 import asyncio
+import bisect
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, ClassVar
@@ -102,6 +108,8 @@ class ReplaySource(Source):
         self._data: np.ndarray | None = None
         self._block = 1
         self._first = 0  # file row where playing (and each loop) starts
+        self._gaps: dict[int, int] = {}
+        self._gap_rows: list[int] = []
         self._index: int | None = None  # next stream index to emit
         self._offset: int | None = None  # next file row to emit
 
@@ -122,6 +130,9 @@ class ReplaySource(Source):
                                       f"{self.ctx.node}: start={p.start} s is at or past the end of "
                                       f"the recording ({data.shape[0] / rec.rate:.6g} s)"))
         self._rec, self._data, self._first = rec, data, first
+        # row -> samples missing before it (rows after the start only: playing starts fresh there)
+        self._gaps = {int(r): int(m) for r, m in getattr(rec, "gaps", ()) if first < r < data.shape[0] and m > 0}
+        self._gap_rows = sorted(self._gaps)
         self._block = p.block_samples if p.block_samples is not None else max(1, int(round(p.block * rec.rate)))
         if self._index is None:  # not restored
             self._index = self._offset = first
@@ -161,6 +172,11 @@ class ReplaySource(Source):
 
     # ------------------------------------------------------------------- run
 
+    def _stop(self, off: int) -> int:
+        """Where a block starting at row ``off`` must end: the next gap's row, or the end."""
+        k = bisect.bisect_right(self._gap_rows, off)
+        return self._gap_rows[k] if k < len(self._gap_rows) else self._data.shape[0]  # type: ignore[union-attr]
+
     def _next_block(self) -> np.ndarray | None:
         """The next block from the current offset (not advancing), or None at the end."""
         data = self._data
@@ -170,14 +186,20 @@ class ReplaySource(Source):
             if not self.params.loop:
                 return None
             off = self._offset = self._first
-        if off + size <= n or not self.params.loop:
-            return data[off : off + size]  # a view (only the last block may be short)
+        if off + size <= self._stop(off) or not self.params.loop:
+            return data[off : min(off + size, self._stop(off))]  # a view (only the last block may be short)
         parts, need = [], size
         while need > 0:  # across the wrap: tail + head (+ more, if the loop is short)
-            take = min(need, n - off)
+            stop = self._stop(off)
+            take = min(need, stop - off)
             parts.append(data[off : off + take])
             need -= take
-            off = off + take if off + take < n else self._first
+            if off + take < n:
+                if off + take == stop:
+                    break  # a gap: the block ends before it
+                off += take
+            else:
+                off = self._first
         block = np.concatenate(parts)
         block.flags.writeable = False
         return block
@@ -205,8 +227,9 @@ class ReplaySource(Source):
             if block is None:
                 self.ctx.log.info("%s: end of recording %s", self.ctx.node, rec.path)
                 return
-            if speed > 0:
-                due = t_start + (self._index + block.shape[0] - base) / per_s
+            gap = self._gaps.get(self._offset, 0)  # type: ignore[arg-type]
+            if speed > 0:  # (a gap's samples take their time too, as they did on the wire)
+                due = t_start + (self._index + gap + block.shape[0] - base) / per_s
                 now = _clock()
                 if now - due > self.MAX_LAG:
                     self.ctx.log.warning("%s: replay %.3g s behind schedule; re-basing",
@@ -216,5 +239,6 @@ class ReplaySource(Source):
                     await _sleep(wait)
             else:
                 await _sleep(0)
-            await emit("samples", SampleBlock(index=self._index, rate=rate, data=block))
+            await emit("samples", SampleBlock(index=self._index + gap, rate=rate, data=block, gap_before=gap))
+            self._index += gap  # only once emitted: a successor given state() replays the gap itself
             self._advance(block.shape[0])

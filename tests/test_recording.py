@@ -193,11 +193,21 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[bytes, np.ndarr
 
 
 def check_prefix(rec, data: np.ndarray, events: list[str]) -> None:
-    """What was read is exactly a prefix of what was written: nothing invented, nothing reordered."""
+    """What was read is what was written, less the spans lost to damage (each one a gap in the
+    samples, so every sample read keeps its row): nothing invented, nothing reordered."""
     assert rec.n <= data.shape[0]
-    assert np.array_equal(bits(rec.samples), bits(data[: rec.n]))
+    kept, row, src = [], 0, 0
+    for at, missing in [*rec.gaps, (rec.n, 0)]:
+        kept.append(data[src : src + at - row])
+        src += at - row + missing
+        row = at
+    assert src <= data.shape[0]
+    assert np.array_equal(bits(rec.samples), bits(np.concatenate(kept)))
     got = [json.dumps(e.data, separators=(",", ":")) for e in rec.events]
-    assert got == events[: len(got)]
+    it = iter(events)
+    assert all(g in it for g in got), "events read are not a subsequence of the events written"
+    if all(d.resumed_at is None for d in getattr(rec, "damages", [])):  # nothing skipped: a prefix
+        assert got == events[: len(got)]
 
 
 def read_damaged(path: Path, caplog: pytest.LogCaptureFixture):
@@ -262,7 +272,8 @@ def test_corrupted_bytes_are_always_noticed(tmp_path: Path, caplog, reference, w
     located = [s for s in spots if s >= header_record_end]
     first = located[0] if located else spots[0]
     assert rec.damage.offset <= first or rec.damage.data_complete
-    assert len(warnings) == 1 and str(path) in warnings[0]
+    # one warning per damaged span, each naming the file
+    assert len(warnings) == len(rec.damages) >= 1 and all(str(path) in w for w in warnings)
 
 
 def test_unfinished_file_says_where_it_ends(tmp_path: Path, caplog, reference) -> None:

@@ -274,3 +274,73 @@ def test_record_end_to_end(demo: Path, tmp_path: Path, capsys) -> None:
 def test_record_refuses_bad_duration(demo: Path, tmp_path: Path, capsys) -> None:
     assert main(["record", str(demo / "scene.yaml"), "--out", str(tmp_path / "r.mcap"), "--duration", "-1"]) == 2
     assert "--duration" in capsys.readouterr().err
+
+
+# ------------------------------------------------- damage in the middle, gaps
+
+
+def _chunk_offsets(raw: bytes) -> list[int]:
+    from bioai2d.recording import mcap
+
+    end = len(raw) - len(mcap.MAGIC)  # before the closing magic
+    return [off for off, op, _b0, _b1 in mcap.iter_records(raw, len(mcap.MAGIC), end) if op == mcap.OP_CHUNK]
+
+
+def _damaged_in_the_middle(tmp_path: Path, n: int = 20000) -> tuple[Path, np.ndarray]:
+    """A 2 s recording (0.1 s chunks) with one byte flipped inside its 11th chunk."""
+    data = distinct(n)
+    w = RecordingWriter(tmp_path / "rec.mcap", RATE)
+    w.append(data)
+    w.close()
+    raw = bytearray((tmp_path / "rec.mcap").read_bytes())
+    chunks = _chunk_offsets(bytes(raw))
+    raw[(chunks[10] + chunks[11]) // 2] ^= 0x20
+    (tmp_path / "rec.mcap").write_bytes(bytes(raw))
+    return tmp_path / "rec.mcap", data
+
+
+def test_a_damaged_chunk_in_the_middle_costs_only_that_chunk(tmp_path: Path, caplog) -> None:
+    path, data = _damaged_in_the_middle(tmp_path)
+    with caplog.at_level(logging.WARNING, logger="bioai2d.recording"):
+        rec = open_recording(path)
+    assert not rec.complete and len(rec.damages) == 1
+    d = rec.damage
+    assert d.resumed_at is not None and d.resumed_at > d.offset and "checksum" in d.reason
+    # the chunk's samples are lost, as a gap: every later sample keeps its row
+    assert len(rec.gaps) == 1
+    row, missing = rec.gaps[0]
+    assert d.lost_samples == missing and 0 < missing <= 1100 and rec.n == data.shape[0] - missing
+    assert np.array_equal(rec.samples[:row], data[:row])
+    assert np.array_equal(rec.samples[row:], data[row + missing:])
+    (msg,) = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert str(path) in msg and f"byte {d.offset}" in msg and "resumed" in msg and f"{missing} samples" in msg
+
+
+@pytest.mark.parametrize("block", [7, 128, 1000])
+def test_replay_plays_a_recordings_gaps_as_gap_before(tmp_path: Path, block: int) -> None:
+    path, data = _damaged_in_the_middle(tmp_path)
+    rec = open_recording(path)
+    (row, missing), = rec.gaps
+    blocks = asyncio.run(collect(make(tmp_path, speed=0, block_samples=block)))
+    # no block spans the gap; the one after it says so, and its index is past the missing samples
+    assert [b.gap_before for b in blocks if b.gap_before] == [missing]
+    after = next(b for b in blocks if b.gap_before)
+    assert after.index == row + missing
+    rows = np.concatenate([b.data for b in blocks])
+    assert np.array_equal(rows, rec.samples)
+    for a, b in zip(blocks, blocks[1:]):
+        assert b.index == a.end + b.gap_before
+
+
+def test_convert_keeps_gaps_and_refuses_csv_for_a_gappy_recording(tmp_path: Path, capsys) -> None:
+    path, _data = _damaged_in_the_middle(tmp_path)
+    rec = open_recording(path)
+    assert main(["convert", str(path), str(tmp_path / "fixed.mcap")]) == 0
+    fixed = open_recording(tmp_path / "fixed.mcap")
+    assert fixed.complete and fixed.damage is None and fixed.gaps == rec.gaps
+    assert np.array_equal(fixed.samples, rec.samples)
+    capsys.readouterr()
+    assert main(["convert", str(path), str(tmp_path / "out.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"{path}:") and "1 gap(s)" in err and "CSV" in err
+    assert not (tmp_path / "out.csv").exists()

@@ -54,6 +54,8 @@ class Bundle:
     annotations: list[fmt.Annotation] = field(default_factory=list)
     events: list[fmt.Event] = field(default_factory=list)
     source: Path | None = None
+    #: ``(row, missing)``: samples missing before ``row`` (a native recording's gaps).
+    gaps: list[tuple[int, int]] = field(default_factory=list)
 
 
 def sidecar(path: str | Path, suffix: str) -> Path:
@@ -211,6 +213,12 @@ def load_csv(path: str | Path) -> Bundle:
 def save_csv(path: str | Path, b: Bundle) -> list[Path]:
     """Write ``b`` as CSV interchange plus the sidecars it needs; returns every file written."""
     path = Path(path)
+    if b.gaps:
+        # DESIGN.md's interchange CSV has a uniform t: it cannot say that samples are missing.
+        raise UserError.at(b.source or path, 0,
+                           f"has {len(b.gaps)} gap(s) ({sum(m for _, m in b.gaps)} samples missing), which "
+                           "CSV interchange (uniform t) cannot hold; keep the native recording "
+                           "(any MCAP reader opens it)")
     comments = []
     if b.profile is not None:
         comments.append(PROFILE_COMMENT + " " + json.dumps(b.profile, sort_keys=True, separators=(",", ":")))
@@ -250,7 +258,8 @@ def save_csv(path: str | Path, b: Bundle) -> list[Path]:
 
 def load_native(path: str | Path) -> Bundle:
     rec = open_recording(path)
-    return Bundle(rec.samples, rec.rate, rec.t0, rec.profile, list(rec.annotations), list(rec.events), rec.path)
+    return Bundle(rec.samples, rec.rate, rec.t0, rec.profile, list(rec.annotations), list(rec.events), rec.path,
+                  list(rec.gaps))
 
 
 def save_native(path: str | Path, b: Bundle) -> list[Path]:
@@ -268,7 +277,12 @@ def save_native(path: str | Path, b: Bundle) -> list[Path]:
                 w.annotate(a.kind, **a.fields)
             for e in b.events:
                 w.event(e.data, topic=e.topic)
-            w.append(data, index=0)
+            row, index = 0, 0
+            for at, missing in [*b.gaps, (data.shape[0], 0)]:  # each gap-free span at its own index
+                if at > row:
+                    w.append(data[row:at], index=index)
+                index += at - row + missing
+                row = at
         finally:
             w.close()
         os.replace(tmp, path)

@@ -3,10 +3,15 @@
 The file is scanned once from the start (MCAP's summary is not needed and not
 trusted: a killed recorder never wrote one). Each chunk is taken whole or not
 at all: its CRC, its declared sizes and time range, and every record in it must
-check out. The scan stops at the first record that does not, and everything
-before it is the recording; :attr:`NativeRecording.damage` says at which byte
-and why, and a warning naming the file, the byte offset and the readable time
-is logged. A file that ends without MCAP's data-end record and footer (the
+check out. At the first record that does not, the reader looks for the next
+chunk that does (a chunk is self-checking: its CRC covers its records) and
+resumes there, so one bad sector costs the chunks it hits (0.1 s each by
+default), not the rest of the file. The samples lost in between become a gap
+(:attr:`NativeRecording.gaps`, replayed as ``gap_before``), so every later
+sample keeps its true time. :attr:`NativeRecording.damage` says at which byte
+the first damage is and why (:attr:`NativeRecording.damages` lists every
+damaged span), and a warning naming the file, the byte offset and the readable
+time is logged. A file that ends without MCAP's data-end record and footer (the
 writer was killed or is still writing) is reported the same way. Only damage
 before the header (bad magic, a damaged ``bioai2d.recording`` metadata record)
 leaves nothing readable: that raises :class:`~bioai2d.errors.InputError`.
@@ -47,9 +52,14 @@ class Damage:
     t: float
     #: True if all samples, events and annotations were read (the damage is in the summary/footer).
     data_complete: bool = False
+    #: Where reading resumed (the next intact chunk), or None if nothing after the damage was readable.
+    resumed_at: int | None = None
+    #: Samples known to be lost in the damaged span (0 where unknown: nothing was read after it).
+    lost_samples: int = 0
 
     def __str__(self) -> str:
-        return f"byte {self.offset}: {self.reason}"
+        tail = f" (resumed at byte {self.resumed_at}, {self.lost_samples} samples lost)" if self.resumed_at else ""
+        return f"byte {self.offset}: {self.reason}{tail}"
 
 
 class _Stop(Exception):
@@ -100,6 +110,7 @@ class NativeRecording:
         self.events: list[fmt.Event] = []
         self.metadata: dict[str, dict[str, str]] = {}
         self.damage: Damage | None = None
+        self.damages: list[Damage] = []
         self.complete = False
         self.skipped_messages = 0
         self._segments: list[tuple[Any, int, int]] = []  # (buffer, data offset, rows)
@@ -214,32 +225,81 @@ class NativeRecording:
         events: list[tuple[int, int, fmt.Event]] = []
         annotations: list[tuple[int, int, fmt.Annotation]] = []
         self._ev, self._an = events, annotations
-        try:
-            self._scan(buf)
-        except _Stop as stop:
-            if not self._have_header:
-                raise self._fail(stop.offset, stop.reason) from None
-            self.damage = Damage(stop.offset, stop.reason, self.n / self.rate, stop.data_complete)
+        self._resync_from: tuple[_Stop, float, int] | None = None  # the damage being skipped over
+        pos = len(mcap.MAGIC)
+        while pos is not None:
+            try:
+                self._scan(buf, pos)
+                pos = None
+            except _Stop as stop:
+                if not self._have_header:
+                    raise self._fail(stop.offset, stop.reason) from None
+                pos = self._damaged(buf, stop)
         if not self._have_header:
             raise self._fail(0, "not a bioai2d recording: no 'bioai2d.recording' metadata record")
         events.sort(key=lambda e: (e[0], e[1]))
         annotations.sort(key=lambda a: (a[0], a[1]))
         self.events = [e for _, _, e in events]
         self.annotations = [a for _, _, a in annotations]
-        if self.damage is not None:
-            d = self.damage
-            what = "all data was read" if d.data_complete else (
-                f"read {self.n} samples ({d.t:.3f} s), {len(self.events)} events and "
-                f"{len(self.annotations)} annotations before it")
+        self.damage = self.damages[0] if self.damages else None
+        self.complete = self.complete and self.damage is None  # a damaged span was skipped: not whole
+        for d in self.damages:
+            if d.data_complete:
+                what = "all data was read"
+            elif d.resumed_at is not None:
+                what = (f"reading resumed at byte {d.resumed_at} after {d.t:.3f} s, "
+                        f"{d.lost_samples} samples ({d.lost_samples / self.rate:.3f} s) lost")
+            else:
+                what = (f"read {self.n} samples ({d.t:.3f} s), {len(self.events)} events and "
+                        f"{len(self.annotations)} annotations before it")
             log.warning("%s: recording damaged at byte %d: %s; %s", path, d.offset, d.reason, what)
         if self.gaps:
             log.info("%s: %d gap(s) in the samples, %d samples missing in all", path, len(self.gaps),
                      sum(g for _, g in self.gaps))
 
-    def _scan(self, buf: mmap.mmap) -> None:
+    def _damaged(self, buf: mmap.mmap, stop: _Stop) -> int | None:
+        """Note the damage; return where an intact chunk resumes the scan, or None."""
+        if self._resync_from is None:
+            self._resync_from = (stop, self.n / self.rate, self.n)
+        start, t, _n = self._resync_from
+        nxt = None if stop.data_complete else self._next_chunk(buf, stop.offset + 1)
+        if nxt is None:
+            self.damages.append(Damage(start.offset, start.reason, t, start.data_complete))
+            self._resync_from = None
+        return nxt
+
+    def _next_chunk(self, buf: mmap.mmap, pos: int) -> int | None:
+        """The offset of the next chunk record after ``pos`` whose CRC checks out."""
         end = len(buf)
-        off = len(mcap.MAGIC)
-        saw_header = False
+        while (pos := buf.find(bytes([mcap.OP_CHUNK]), pos, end)) != -1:
+            try:
+                for _off, op, b0, b1 in mcap.iter_records(buf, pos, end):
+                    c = mcap.Cursor(buf, b0, b1)
+                    c.u64(), c.u64()
+                    usize, crc = c.u64(), c.u32()
+                    compression = c.string()
+                    records = c.raw(c.u64())
+                    if crc and c.pos == c.end and compression in ("", "zstd", "lz4"):
+                        data = _decompress(compression, records, usize) if compression else records
+                        if len(data) == usize and zlib.crc32(data) == crc:
+                            return pos
+                    break
+            except Exception:  # any candidate that does not parse is just not a chunk
+                pass
+            pos += 1
+        return None
+
+    def _resumed(self, off: int) -> None:
+        """A chunk after a damaged span was taken: close the damage record with what was lost."""
+        if self._resync_from is not None:
+            start, t, n = self._resync_from
+            lost = self.gaps[-1][1] if self.gaps and self.gaps[-1][0] == n else 0
+            self.damages.append(Damage(start.offset, start.reason, t, False, off, lost))
+            self._resync_from = None
+
+    def _scan(self, buf: mmap.mmap, off: int) -> None:
+        end = len(buf)
+        saw_header = self._have_header or off > len(mcap.MAGIC)
         try:
             for off, op, b0, b1 in mcap.iter_records(buf, off, end):
                 c = mcap.Cursor(buf, b0, b1)
@@ -258,11 +318,13 @@ class NativeRecording:
                         self._header(off, entries)
                 elif op == mcap.OP_CHUNK:
                     self._chunk(buf, off, c)
+                    self._resumed(off)
                 elif op in (mcap.OP_SCHEMA, mcap.OP_CHANNEL, mcap.OP_MESSAGE):
                     self._commit(buf, off, [self._parse(op, c, buf)])
                 elif op == mcap.OP_DATA_END:
                     crc = c.u32()
-                    if crc and zlib.crc32(memoryview(buf)[:off]) != crc:
+                    # (after a damaged span, already reported, the whole-section CRC cannot match)
+                    if crc and not self.damages and zlib.crc32(memoryview(buf)[:off]) != crc:
                         raise _Stop(off, "data section checksum does not match: a byte outside the "
                                          "chunks changed (every chunk itself checked out)", data_complete=True)
                     self._tail(buf, b1)
@@ -367,6 +429,8 @@ class NativeRecording:
                                          f"{self.rate} Hz x {self.channels}")
                     if nxt is None:
                         first, nxt = index, index
+                    if self._resync_from is not None and index > nxt + gap:
+                        gap = index - nxt  # the samples of the chunks lost to damage
                     if index != nxt + gap:
                         raise ValueError(f"samples at index {index} do not follow the previous block "
                                          f"(expected {nxt} + gap {gap})")
