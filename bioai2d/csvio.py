@@ -43,9 +43,7 @@ line-by-line scan run, to name the first bad line.
 from __future__ import annotations
 
 import math
-import os
 import re
-import secrets
 from dataclasses import dataclass, field
 from itertools import repeat
 from pathlib import Path
@@ -53,6 +51,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from .atomic import replaced_atomically
 from .errors import InputError, UserError
 
 __all__ = ["CsvRecording", "read_csv", "write_csv", "HEADER", "STEP_RTOL"]
@@ -371,23 +370,14 @@ def write_csv(path: str | Path, data: np.ndarray, rate: float, t0: float = 0.0,
     head = [f"# {line}".rstrip() for c in comments for line in str(c).splitlines() or [""]]
     head.append(",".join(HEADER))
 
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            with open(tmp, "x", encoding="utf-8", newline="\n") as f:
-                f.write("\n".join(head))
+        with replaced_atomically(path) as tmp, open(tmp, "x", encoding="utf-8", newline="\n") as f:
+            f.write("\n".join(head))
+            f.write("\n")
+            if arr.shape[0]:
+                f.write("\n".join(map(",".join, zip(*cols))))
                 f.write("\n")
-                if arr.shape[0]:
-                    f.write("\n".join(map(",".join, zip(*cols))))
-                    f.write("\n")
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
     except OSError as exc:
         raise UserError.at(path, 0, f"cannot write: {exc.strerror or exc}") from None
     return path

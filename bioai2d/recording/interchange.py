@@ -29,6 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..atomic import replaced_atomically
 from ..csvio import read_csv, write_csv
 from ..errors import InputError, UserError
 from . import format as fmt
@@ -264,12 +265,9 @@ def load_native(path: str | Path) -> Bundle:
 
 def save_native(path: str | Path, b: Bundle) -> list[Path]:
     """Write ``b`` as a native recording (temporary name, then renamed into place)."""
-    import os
-
     path = Path(path)
     data = np.asarray(b.samples)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with replaced_atomically(path) as tmp:
         w = RecordingWriter(tmp, b.rate, b.profile, channels=data.shape[1], t0=b.t0, wall_clock=False,
                             chunk_seconds=max(0.1, 32768 / b.rate), chunk_bytes=4 << 20)
         try:
@@ -285,13 +283,6 @@ def save_native(path: str | Path, b: Bundle) -> list[Path]:
                 row = at
         finally:
             w.close()
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     return [path]
 
 

@@ -29,6 +29,7 @@ from typing import IO, Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..atomic import replaced_atomically
 from .. import __version__
 from ..errors import UserError
 from ..messages import Message, SampleBlock, encode_event
@@ -439,8 +440,7 @@ def write_recording(path: str | Path, samples: np.ndarray, rate: float, profile:
     arr = np.asarray(samples)
     if arr.ndim != 2:
         raise ValueError(f"samples must be 2-D (n, channels), got {arr.shape}")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with replaced_atomically(path) as tmp:
         w = RecordingWriter(tmp, rate, profile, channels=arr.shape[1], t0=t0, wall_clock=False,
                             chunk_bytes=4 << 20, chunk_seconds=max(0.1, 32768 / float(rate)))
         try:
@@ -458,11 +458,4 @@ def write_recording(path: str | Path, samples: np.ndarray, rate: float, profile:
             w.close(fsync=False)
             raise
         w.close()
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
     return path
