@@ -379,3 +379,28 @@ class Gap(Message):
             "reason": self.reason,
             "exact": self.exact,
         }
+
+
+@dataclass(frozen=True, slots=True)
+class Scope(Message):
+    """A min/max envelope of the (filtered) samples for display (``bioai2d.dsp.scope``).
+
+    Bin ``k`` of this message spans samples ``index + k * bin_len`` onwards;
+    ``lo``/``hi`` are (bins, channels) volts. On the wire the values are
+    integers in units of ``unit`` volts, channel-major (``lo[c][k]``), which
+    keeps a frame a few hundred bytes.
+    """
+
+    topic: ClassVar[str] = "scope"
+    bin_len: int = 1
+    lo: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    hi: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    unit: float = 1.0e-7
+
+    def payload(self) -> dict[str, Any]:
+        def ints(a: np.ndarray) -> list[list[int]]:
+            q = np.rint(np.clip(np.nan_to_num(a, nan=0.0) / self.unit, -1e15, 1e15)).astype(np.int64)
+            return q.T.tolist()
+
+        return {"dt": self.bin_len / self.rate, "n": int(self.lo.shape[0]), "unit": self.unit,
+                "lo": ints(self.lo), "hi": ints(self.hi)}

@@ -4,7 +4,14 @@
 # through the eight gestures, a two-finger stroke among them) on the scene's
 # sensor profile (the packaged default: no `sensor:` key), in real time and in
 # a loop, each pass a fresh take. Clients connect to ws://127.0.0.1:8765 and
-# subscribe to touch, track, swipe, spike, neuron or status events.
+# subscribe to touch, track, swipe, spike, neuron, scope, gesture, emotion,
+# mood, action or status events; a browser opens the dashboard at
+# http://127.0.0.1:8765/dashboard/ (docs/dashboard.md).
+#
+# Every stage runs only while some client wants one of its outputs: with
+# nobody connected only the source runs; the classifier and the agent start
+# when a client (the dashboard's gesture or agent panel) subscribes to
+# gesture, emotion, mood or action, the scope when one subscribes to scope.
 nodes:
   source:
     plugin: simulator
@@ -30,6 +37,22 @@ nodes:
   tracker:
     plugin: tracker
     inputs: {touch: locator.touch}
+  scope:
+    # The dashboard's scope: a min/max envelope of the filtered signal at
+    # ~150 points/s/channel, one event per 0.1 s (docs/dashboard.md).
+    plugin: scope
+    inputs: {samples: filter.filtered}
+  classifier:
+    # Gesture and emotion (docs/classifier.md), off the event loop, on the packaged model.
+    plugin: classifier
+    inputs: {samples: filter.filtered}
+    params: {threads: 1}
+  agent:
+    # The owner's mood and the robot dog's response (docs/agent.md), embedded
+    # deterministic rules: no network.
+    plugin: agent
+    inputs: {gesture: classifier.gesture, emotion: classifier.emotion}
+    params: {backend: rules, context_file: contexts/home_from_work.yaml}
   lif:
     # Supp. Note 2's leaky integrate-and-fire neuron on the pad's current (runs
     # only while a client subscribes to `neuron`).
@@ -38,5 +61,14 @@ nodes:
   ws:
     plugin: websocket
     inputs:
-      events: [locator.touch, tracker.track, tracker.swipe, spikes.spike, lif.neuron]
-    params: {host: 127.0.0.1, port: 8765}
+      events: [locator.touch, tracker.track, tracker.swipe, spikes.spike, lif.neuron, scope.scope,
+               classifier.gesture, classifier.emotion, agent.mood, agent.action]
+    params:
+      host: 127.0.0.1
+      port: 8765
+      dashboard: true    # GET http://127.0.0.1:8765/dashboard/ (off unless asked for)
+      # Browser pages from elsewhere (any site a local browser opens) may not
+      # read the stream; the dashboard's own origin may.
+      allowed_origins: ["http://127.0.0.1:*", "http://localhost:*", "http://[::1]:*"]
+runtime:
+  stats_interval: 2.0    # the dashboard's health panel: per-stage figures every 2 s

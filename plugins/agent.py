@@ -162,7 +162,9 @@ class AffectiveAgent(AsyncTransform):
         self.counters["cues"] += 1
         now = self.clock()
         if self.backend.local:
-            return self._answer_local(self.backend, cue, now)
+            # Answered within this call: no wait to report (latency 0), so that a
+            # replay reproduces the events exactly, this field included.
+            return self._answer_local(self.backend, cue, None)
         hit = self.cache.get(self._key(cue), now)
         if hit is not None:
             self.counters["cached"] += 1
@@ -287,13 +289,14 @@ class AffectiveAgent(AsyncTransform):
         reprobe = getattr(self.backend.params, "reprobe_s", 30.0)
         return now - self.probed_at >= reprobe
 
-    def _answer_local(self, backend: Backend, cue: Cue, t_cue: float, fallback: str = "") -> list[tuple[str, Message]]:
+    def _answer_local(self, backend: Backend, cue: Cue, t_cue: float | None,
+                      fallback: str = "") -> list[tuple[str, Message]]:
         if fallback:
             self.counters["fallbacks"] += 1
         reply = backend.answer_now(Request(self.context, cue))
         return self._publish(cue, reply, backend.name, t_cue, fallback=fallback)
 
-    def _publish(self, cue: Cue, reply: AgentReply, backend: str, t_cue: float, cached: bool = False,
+    def _publish(self, cue: Cue, reply: AgentReply, backend: str, t_cue: float | None, cached: bool = False,
                  fallback: str = "") -> list[tuple[str, Message]]:
         self.counters["answers"] += 1
         probs = reply.probs()
@@ -301,7 +304,7 @@ class AffectiveAgent(AsyncTransform):
         s = summary(probs)
         coarse = max(("positive", "neutral", "negative"), key=lambda c: s[f"p_{c}"])
         spec = reply.action.spec()
-        latency = max(0.0, self.clock() - t_cue)
+        latency = 0.0 if t_cue is None else max(0.0, self.clock() - t_cue)
         mood = Mood(
             cue.index, cue.rate, start=cue.start, label=label, coarse=coarse,
             probs=tuple(probs.items()), valence=s["valence"], arousal=s["arousal"], gesture=cue.gesture,

@@ -28,6 +28,15 @@ error reply, then a 1008 close if it keeps on); limits on message size,
 buffered frames and the write buffer are explicit params; optional TLS.
 Whatever a client does, it can only cost its own connection: the signal path
 (``consume``) never waits for any client.
+
+Dashboard (``dashboard: true``, docs/dashboard.md): plain HTTP GETs on the same
+port (requests without ``Upgrade: websocket``) are answered from a fixed table
+of the files shipped in ``bioai2d/dashboard/`` (read once at ``prepare()``),
+plus a generated ``config.json`` (the pad's size and electrodes, whether a
+token is needed; never the token). A path is looked up in that table as it is,
+so no request can reach any other file. The page is then an ordinary client of
+the protocol below: it passes the same origin check and authenticates like any
+browser, with an ``auth`` first message.
 """
 
 from __future__ import annotations
@@ -35,19 +44,23 @@ from __future__ import annotations
 import asyncio
 import http
 import itertools
+import json
 import logging
 import os
 import socket
 import ssl
 import weakref
 from collections import deque
+from pathlib import Path
 from typing import Any, ClassVar
 
 from pydantic import Field, SecretStr, model_validator
 from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+import bioai2d
 from bioai2d import wsproto
 from bioai2d.errors import ConfigError, Problem, UserError
 from bioai2d.messages import Message, encode_event
@@ -59,6 +72,32 @@ CLOSE_TRY_AGAIN_LATER = 1013
 
 #: Protocol replies a client may have pending before we stop reading its requests.
 _MAX_PENDING_REPLIES = 32
+
+#: The dashboard's static files (package data) and the URL path they are served under.
+DASHBOARD_DIR = Path(bioai2d.__file__).resolve().parent / "dashboard"
+DASHBOARD_PATH = "/dashboard/"
+_CONTENT_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".json": "application/json",
+}
+# The page loads nothing from elsewhere and talks only to the server it came
+# from ('self' covers ws:// to the same host and port in CSP 3 browsers).
+_STATIC_HEADERS = (
+    ("Cache-Control", "no-cache"),
+    ("X-Content-Type-Options", "nosniff"),
+    ("Referrer-Policy", "no-referrer"),
+    ("X-Frame-Options", "DENY"),
+    ("Content-Security-Policy",
+     "default-src 'self'; connect-src 'self'; img-src 'self' data:; frame-ancestors 'none'; base-uri 'none'; "
+     "form-action 'none'"),
+)
+
+
+def _is_upgrade(request: Request) -> bool:
+    """Whether a request asks for a websocket (anything else is a plain HTTP GET)."""
+    return any("websocket" in v.lower() for v in request.headers.get_all("Upgrade"))
 
 
 class _Client:
@@ -190,6 +229,9 @@ class WebsocketSink(Sink):
         )
         rate_burst: int = Field(40, ge=1, description="client messages allowed in a burst above rate_limit")
         handshake_timeout: float = Field(10.0, gt=0, description="seconds a client has to complete the opening handshake")
+        dashboard: bool = Field(
+            False, description="also serve the dashboard page (GET /dashboard/) on this port; docs/dashboard.md"
+        )
         certfile: str | None = Field(None, min_length=1, description="TLS certificate chain (PEM): serve wss://")
         keyfile: str | None = Field(None, min_length=1, description="TLS private key (PEM), if not in certfile")
 
@@ -232,6 +274,9 @@ class WebsocketSink(Sink):
         self._authed: weakref.WeakSet[ServerConnection] = weakref.WeakSet()  # by header, at the handshake
         self._pending: set[ServerConnection] = set()  # connected, not yet authenticated
         self._last_report: dict[str, tuple[float, int]] = {}  # throttled reports: kind -> (time, suppressed)
+        self._static: dict[str, tuple[bytes, str]] | None = None  # URL path -> (body, content type)
+        self.http_served = 0  # dashboard GETs answered 200
+        self.http_refused = 0  # dashboard GETs answered 404
 
     # ------------------------------------------------------------ lifecycle
 
@@ -253,6 +298,7 @@ class WebsocketSink(Sink):
                                  node, len(self._token))
         self._ssl = self._tls_context()
         self.scheme = "wss" if self._ssl is not None else "ws"
+        self._static = self._load_dashboard() if p.dashboard else None
         if self._token is not None and self._ssl is None and not wsproto.is_loopback(p.host):
             self.ctx.log.warning("%s: serving on %s without TLS: tokens and events travel in clear text "
                                  "(set certfile/keyfile, or keep the network trusted)", node, p.host)
@@ -285,6 +331,50 @@ class WebsocketSink(Sink):
         if any(ch.isspace() for ch in token) or not token.isprintable():
             raise UserError(f"{node}: {where}: the token must be one word of printable characters")
         return token
+
+    def _load_dashboard(self) -> dict[str, tuple[bytes, str]]:
+        """The table of everything the dashboard serves: read once, so a request never touches the disk."""
+        files: dict[str, tuple[bytes, str]] = {}
+        try:
+            entries = sorted(DASHBOARD_DIR.iterdir())
+        except OSError as exc:
+            raise UserError(f"{self.ctx.node}: dashboard: cannot read {DASHBOARD_DIR}: {exc.strerror or exc}") from None
+        for f in entries:
+            ctype = _CONTENT_TYPES.get(f.suffix)
+            if ctype is None or not f.is_file() or f.name.startswith("."):
+                continue
+            files[DASHBOARD_PATH + f.name] = (f.read_bytes(), ctype)
+        index = files.get(DASHBOARD_PATH + "index.html")
+        if index is None:
+            raise UserError(f"{self.ctx.node}: dashboard: {DASHBOARD_DIR / 'index.html'} is missing "
+                            "(is the package installed with its data files?)")
+        files[DASHBOARD_PATH] = index
+        prof = self.ctx.profile
+        conf = {
+            "protocol": bioai2d.PROTOCOL_VERSION,
+            "auth": self._token is not None,
+            "pad": {"width": float(prof.pad.width), "height": float(prof.pad.height)},
+            "electrodes": [[float(x), float(y)] for x, y in prof.electrode_positions()],
+        }
+        files[DASHBOARD_PATH + "config.json"] = (json.dumps(conf).encode(), _CONTENT_TYPES[".json"])
+        return files
+
+    def _serve_static(self, connection: ServerConnection, request: Request) -> Response:
+        """Answer a plain HTTP GET from the dashboard's table (the only files it can reach)."""
+        path = request.path.split("?", 1)[0].split("#", 1)[0]
+        if path in ("/", DASHBOARD_PATH.rstrip("/")):
+            resp = connection.respond(http.HTTPStatus.FOUND, f"see {DASHBOARD_PATH}\n")
+            resp.headers["Location"] = DASHBOARD_PATH
+            return resp
+        assert self._static is not None
+        hit = self._static.get(path)
+        if hit is None:
+            self.http_refused += 1
+            return connection.respond(http.HTTPStatus.NOT_FOUND, "not found\n")
+        body, ctype = hit
+        self.http_served += 1
+        headers = Headers([("Content-Type", ctype), ("Content-Length", str(len(body))), *_STATIC_HEADERS])
+        return Response(http.HTTPStatus.OK.value, "OK", headers, body)
 
     def _tls_context(self) -> ssl.SSLContext | None:
         p = self.params
@@ -407,7 +497,12 @@ class WebsocketSink(Sink):
     # ------------------------------------------------------------- clients
 
     def _check_request(self, connection: ServerConnection, request: Request) -> Response | None:
-        """The opening handshake: origin, then the Authorization header if there is one."""
+        """The opening handshake: origin, then the Authorization header if there is one.
+
+        With the dashboard on, a plain HTTP GET (no ``Upgrade: websocket``) is a page request instead.
+        """
+        if self._static is not None and not _is_upgrade(request):
+            return self._serve_static(connection, request)
         headers = request.headers
         origins = headers.get_all("Origin")
         if len(origins) > 1 or not wsproto.origin_allowed(origins[0] if origins else None, self.params.allowed_origins):
@@ -677,6 +772,8 @@ class WebsocketSink(Sink):
             "origin_rejected": self.origin_rejected,
             "rate_limited": self.rate_limited,
             "rate_kicked": self.rate_kicked,
+            "http_served": self.http_served,
+            "http_refused": self.http_refused,
             "per_client": [c.info() for c in self._clients.values()],
         }
 

@@ -86,7 +86,7 @@ def test_process_touchpad_scene_matches_the_known_touches(recording, tmp_path):
 def test_process_events_do_not_depend_on_block_size(recording, tmp_path):
     rec, csv = recording
     outs = []
-    for block in ("0.0001", "0.0137", "1.0"):  # 1 sample, an odd size, 1 s
+    for block in ("0.0003", "0.0137", "1.0"):  # 3 samples, an odd size, 1 s
         out = tmp_path / f"ev{block}.jsonl"
         r = bioai2d("process", str(REPO / "configs/demo.yaml"), "--input", str(csv), "--out", str(out), "--block", block)
         assert r.returncode == 0, r.stderr

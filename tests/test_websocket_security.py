@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import random
 import shutil
 import socket
 import ssl
@@ -387,7 +388,9 @@ ABUSE = {
     "reserved-bits": ([masked(0x1, b"{}", rsv=0x40)], {1002}),
     "fragmented-control-frame": ([masked(0x9, b"ping", fin=False)], {1002}),
     "continuation-without-start": ([masked(0x0, b"x")], {1002}),
-    "garbage": ([os.urandom(64) + b"\xff" * 64], {1002, 1007, 1009}),
+    # bytes that are no frame: reserved bits and a reserved opcode in the first byte (random bytes
+    # could instead declare a length that never arrives, and the server rightly waits for it)
+    "garbage": ([b"\xff" + random.Random(7).randbytes(63) + b"\xff" * 64], {1002, 1007, 1009}),
     "huge-single-frame": ([masked(0x1, b"a" * 200_000)], {1009}),
     "huge-fragmented": ([masked(0x1, b"a" * 30_000, fin=False)] + [masked(0x0, b"a" * 30_000, fin=False)] * 5, {1009}),
     "huge-header-claim": ([b"\x81\xff" + struct.pack("!Q", 1 << 62) + os.urandom(4)], {1009}),
