@@ -122,7 +122,10 @@ class Touch(Message):
     ``sigma_y`` and ``cov_xy`` (mm^2) give the full 2x2 covariance of the
     estimate (bioai2d.locate). ``amplitude`` is the pulse's amplitude (the sum
     of the four channels, V), the quantity ``force`` is calibrated from;
-    ``method`` the locator method that made the estimate.
+    ``method`` the locator method that made the estimate. ``amplitudes`` and
+    ``channel_noise`` (optional; not in the event) are the pulse's four
+    amplitudes and their noise, V, for the tracker to combine a held press's
+    pulses at the amplitude level.
     """
 
     topic: ClassVar[str] = "touch"
@@ -137,6 +140,8 @@ class Touch(Message):
     cov_xy: float = 0.0
     amplitude: float = 0.0
     method: str = ""
+    amplitudes: tuple[float, ...] = ()
+    channel_noise: tuple[float, ...] = ()
 
     def payload(self) -> dict[str, Any]:
         return {

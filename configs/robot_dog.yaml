@@ -35,7 +35,8 @@ nodes:
   locator:
     plugin: locator
     inputs: {spike: spikes.spike}
-    params: {method: ratio}
+    # posterior mean around the ML fit (docs/locate.md): the most accurate method; ~0.1-0.5 ms per spike
+    params: {method: bayes}
   classifier:
     plugin: classifier
     inputs: {samples: filter.filtered}

@@ -27,7 +27,8 @@ nodes:
   locator:
     plugin: locator
     inputs: {spike: spikes.spike}
-    params: {method: ratio}
+    # posterior mean around the ML fit (docs/locate.md): the most accurate method; ~0.1-0.5 ms per spike
+    params: {method: bayes}
   ws:
     plugin: websocket
     inputs:

@@ -4,7 +4,8 @@ A thin adapter over :class:`bioai2d.locate.methods.TouchLocator` (the methods,
 their screening and flags are documented there): ``method`` is one of
 ``ratio`` (eq. 22-23), ``ratio_approx`` (eq. 24-25), ``ratio3`` (Supp. Fig. 12's
 third formula), ``isoline`` (the ratio map inverted through a table of
-``table x table`` nodes) and ``ml`` (maximum likelihood, the default). The
+``table x table`` nodes), ``ml`` (maximum likelihood, the default) and
+``bayes`` (the posterior mean around ml's fit, Jeffreys' prior on the pad). The
 forward model is the scene's sensor profile's film (``ctx.profile``), or the
 film given here by ``width`` ... ``nodes``, corrected by ``calibration`` (a file
 written by ``bioai2d calibrate``; relative to the config's folder, else to the
@@ -55,8 +56,9 @@ class Locator(Transform):
     outputs: ClassVar[dict[str, type[Message]]] = {"touch": Touch}
 
     class Params(StageParams):
-        method: Literal["ratio", "ratio_approx", "ratio3", "isoline", "ml"] = Field(
-            "ml", description="ratio | ratio_approx | ratio3 (per-axis maps) | isoline (table) | ml (max. likelihood)")
+        method: Literal["ratio", "ratio_approx", "ratio3", "isoline", "ml", "bayes"] = Field(
+            "ml", description="ratio | ratio_approx | ratio3 (per-axis maps) | isoline (table) | ml (max. likelihood)"
+                              " | bayes (posterior mean around ml, Jeffreys prior on the pad)")
         table: int = Field(128, ge=8, le=1024, description="isoline table nodes per ratio axis (isoline, ml's start)")
         calibration: str | None = Field(None, description="calibration file from `bioai2d calibrate`")
         width: float = Field(
@@ -180,6 +182,8 @@ class Locator(Transform):
             cov_xy=vxy,
             amplitude=est.amplitude,
             method=self.params.method,
+            amplitudes=tuple(msg.amplitudes),
+            channel_noise=tuple(sigma) if isinstance(sigma, tuple) else (float(sigma),) * 4,
         )
         return [("touch", touch)]
 

@@ -9,6 +9,12 @@ touchpad scene). Touches flagged ``poor_fit`` (not one point's split) or
 not tracked. The output depends only on the touches' sample indices, so it is
 the same for any block split; tracks still open at the end of a stream end
 in :meth:`flush`.
+
+``stack: true`` locates a held press from its pulses' summed amplitudes (the
+touches carry them; see :mod:`bioai2d.locate.tracker`) with ``bayes`` on the
+profile's film, or on ``calibration`` (give it the locator's calibration file:
+a held press on a non-uniform film is only right with the model the locator
+used). Off by default for that reason.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from typing import Any, ClassVar
 
 from pydantic import Field
 
-from bioai2d.errors import InputError
+from bioai2d.errors import ConfigError, InputError, Problem
 from bioai2d.locate.speed import RateSpeed
 from bioai2d.locate.tracker import Tracker as _Kernel, TrackerConfig, TrackerState, TrackUpdate
 from bioai2d.messages import Message, Swipe, Touch, Track
@@ -42,6 +48,9 @@ class Tracker(Transform):
         swipe_speed: float = Field(20.0, ge=0, allow_inf_nan=False, description="minimum mean swipe speed (mm/s)")
         ignore_flags: tuple[str, ...] = Field(("poor_fit", "overlap"),
                                               description="touches with any of these flags are not tracked")
+        stack: bool = Field(False, description="locate a held press from its pulses' summed amplitudes")
+        calibration: str | None = Field(None, description="stack: the locator's calibration file (default: "
+                                                         "the profile's film)")
 
     params: Params
 
@@ -51,9 +60,30 @@ class Tracker(Transform):
         self._cfg = TrackerConfig(gate=p.gate, accel=p.accel, gap=p.gap_ms * 1e-3, min_hits=p.min_hits,
                                   max_tracks=p.max_tracks, swipe_distance=p.swipe_distance,
                                   swipe_ratio=p.swipe_ratio, swipe_speed=p.swipe_speed)
-        self.kernel = _Kernel(self._cfg, RateSpeed.from_profile(ctx.profile))
+        self.kernel = _Kernel(self._cfg, RateSpeed.from_profile(ctx.profile),
+                              locator=self._stack_locator(p.calibration) if p.stack else None)
         self._rate: float | None = None
         self.ignored = 0
+
+    def _stack_locator(self, calibration: str | None):
+        from pathlib import Path
+
+        from bioai2d.locate.calibration import Calibration
+        from bioai2d.locate.methods import TouchLocator
+        from bioai2d.locate.model import model_for_film
+        from bioai2d.sensor.film import film_for_profile
+
+        model = model_for_film(film_for_profile(self.ctx.profile))
+        if calibration is not None:
+            path = self.ctx.resolve(calibration)
+            if not path.is_file():
+                path = Path(calibration).expanduser()
+            if not path.is_file():
+                raise ConfigError(Problem(str(calibration), 0, f"{self.ctx.node}: no such calibration file"))
+            cal = Calibration.load(path)
+            cal.check_profile(self.ctx.profile, str(path))
+            model = cal.model(model)
+        return TouchLocator(model, "bayes")
 
     def _track(self, u: TrackUpdate, rate: float) -> tuple[str, Message]:
         return ("track", Track(index=u.index, rate=rate, id=u.id, x=u.x, y=u.y, vx=u.vx, vy=u.vy, speed=u.speed,
@@ -72,7 +102,8 @@ class Tracker(Transform):
             cov = (msg.sigma_x ** 2, msg.cov_xy, msg.sigma_y ** 2)
         else:
             cov = (msg.sigma ** 2, 0.0, msg.sigma ** 2)
-        updates, swipes = self.kernel.update(msg.index, msg.rate, msg.x, msg.y, cov)
+        updates, swipes = self.kernel.update(msg.index, msg.rate, msg.x, msg.y, cov, msg.amplitudes or None,
+                                             msg.channel_noise or None)
         out: list[tuple[str, Message]] = [self._track(u, msg.rate) for u in updates]
         out += [("swipe", Swipe(index=s.index, rate=msg.rate, id=s.id, direction=s.direction, dx=s.dx, dy=s.dy,
                                 speed=s.speed, start=s.start)) for s in swipes]

@@ -102,7 +102,7 @@ def test_noisy_touches_land_within_their_reported_uncertainty(film, locators):
     x, y = rng.uniform(20, 80, 4000), rng.uniform(20, 80, 4000)
     snr = 300.0
     a = film.split(x, y) + rng.normal(0, 1 / snr, (4000, 4))
-    for m in ("isoline", "ml"):
+    for m in ("isoline", "ml", "bayes"):
         r = locators[m].locate(a, 1 / snr)
         z2 = (r.x - x) ** 2 / r.vxx + (r.y - y) ** 2 / r.vyy
         # the covariance is honest: normalised errors have unit variance per axis
@@ -128,6 +128,27 @@ def test_ml_reaches_the_cramer_rao_bound(film, model, locators, snr):
         assert 0.88 < rmse / bound < 1.12, (x0, y0, rmse, bound)
         # and the bias is small against the spread
         assert math.hypot(np.mean(r.x) - x0, np.mean(r.y) - y0) < 0.2 * bound
+
+
+def test_bayes_reaches_the_bound_where_ml_cannot_yet(film, model, locators):
+    """10-15 mm from the rim at SNR 300 the ratios flatten towards the edge within
+    ~2 sigma: ml's errors have an outward tail (RMSE > 1.1 x CRLB, measured 1.11-1.17
+    with 4000 pulses); the posterior mean with Jeffreys' prior on the pad pulls it in."""
+    rng = np.random.default_rng(7)
+    snr, n = 300.0, 3000
+    for x0, y0 in [(12.5, 12.5), (50.0, 12.5), (87.5, 70.8)]:
+        a = film.split(np.full(n, x0), np.full(n, y0)) + rng.normal(0, 1 / snr, (n, 4))
+        c = model.crlb(x0, y0, snr)
+        bound = math.sqrt(c[0, 0] + c[1, 1])
+        ratio = {}
+        for m in ("ml", "bayes"):
+            r = locators[m].locate(a, 1 / snr)
+            ratio[m] = math.sqrt(np.mean((r.x - x0) ** 2 + (r.y - y0) ** 2)) / bound
+        assert ratio["ml"] > 1.1 and ratio["bayes"] < 1.05, (x0, y0, ratio)
+    # and in the centre, where the likelihood is Gaussian, the two agree
+    a = film.split(np.full(500, 50.0), np.full(500, 45.0)) + rng.normal(0, 1 / snr, (500, 4))
+    r0, r1 = locators["ml"].locate(a, 1 / snr), locators["bayes"].locate(a, 1 / snr)
+    assert np.sqrt(np.mean((r0.x - r1.x) ** 2 + (r0.y - r1.y) ** 2)) < 0.1 * math.sqrt(np.mean(r0.vxx))
 
 
 def test_one_pulse_path_agrees_with_the_vectorised_one(film, locators):
@@ -202,7 +223,7 @@ def test_a_saturated_channel_is_refused_or_fitted_without_it_and_flagged(film, l
     a = film.split(x, y) * 4.0
     a[k] = 2.5  # at the rail (saturation 2 V)
     e = locators[method].locate_one(a, 1e-4)
-    if method == "ml":
+    if method in ("ml", "bayes"):
         assert e.ok and e.flags & SAT_FIT
         assert e.cov[0] > 0 and math.isfinite(e.cov[0])
     else:
@@ -212,7 +233,7 @@ def test_a_saturated_channel_is_refused_or_fitted_without_it_and_flagged(film, l
 
 
 @settings(max_examples=60, deadline=None)
-@given(corner=st.integers(0, 3), d=st.floats(0.0, 1.0), method=st.sampled_from(("isoline", "ml")))
+@given(corner=st.integers(0, 3), d=st.floats(0.0, 1.0), method=st.sampled_from(("isoline", "ml", "bayes")))
 def test_a_touch_next_to_an_electrode_is_flagged(film, model, locators, corner, d, method):
     # (within the model's near radius, 2 mm: two film nodes, where the point
     # electrode and R_ex matter; SNR 1000)
@@ -271,7 +292,7 @@ def test_stage_touch_carries_covariance_amplitude_and_method(film, method):
     assert t.sigma_x > 0 and t.sigma_y > 0
     assert t.sigma == pytest.approx(math.sqrt((t.sigma_x ** 2 + t.sigma_y ** 2) / 2))
     assert abs(t.cov_xy) <= t.sigma_x * t.sigma_y
-    if method in ("isoline", "ml"):
+    if method in ("isoline", "ml", "bayes"):
         assert abs(t.x - 42.0) < 0.1 and abs(t.y - 58.0) < 0.1
     # the profile's force curve: a 4 mV pulse is a light touch, well inside 0-50 N
     assert 0.1 < t.force < 10.0

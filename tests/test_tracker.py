@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from bioai2d.locate.methods import TouchLocator
 from bioai2d.locate.model import model_for_film
@@ -164,3 +165,98 @@ def test_stage_publishes_tracks_and_swipes_and_ignores_overlaps(loc):
     assert st.ignored == 1 and st.metrics()["tracks_confirmed"] == 1.0
     ev = tracks[0].to_event()
     assert {"id", "x", "y", "vx", "vy", "speed", "n"} <= set(ev)
+
+
+def _held(film, L, x0, y0, n, rng, stack):
+    a = film.split(np.full(n, x0), np.full(n, y0)) + rng.normal(0, 1 / 300, (n, 4))
+    r = L.locate(a, 1 / 300)
+    tr = Tracker(TrackerConfig(min_hits=1), locator=L if stack else None)
+    for k in range(n):
+        ups, _ = tr.update(k * 500, RATE, float(r.x[k]), float(r.y[k]), (float(r.vxx[k]), float(r.vxy[k]),
+                                                                         float(r.vyy[k])), a[k], (1 / 300,) * 4)
+    return ups[-1], a
+
+
+def test_a_held_press_at_the_rim_is_located_from_its_summed_amplitudes(loc):
+    """5-8 mm from an edge one pulse's bound is 5-10 mm and skewed: averaging the
+    positions stays biased; the summed amplitudes are one pulse of sqrt(n) x the SNR."""
+    film, _ = loc
+    L = TouchLocator(model_for_film(film), "bayes")
+    rng = np.random.default_rng(12)
+    err = {False: [], True: []}
+    whole = 0
+    for trial in range(16):
+        x0, y0 = (rng.uniform(5, 8), rng.uniform(20, 80)) if trial % 2 else (rng.uniform(20, 80), rng.uniform(92, 95))
+        for stack in (False, True):
+            u, a = _held(film, L, x0, y0, 24, rng, stack)
+            err[stack].append((u.x - x0) ** 2 + (u.y - y0) ** 2)
+            if stack:  # the one-pulse estimate of the sum (unless a stray chi^2 restarted the stack)
+                e = L.locate_one(a.sum(axis=0), [math.sqrt(24) / 300] * 4)
+                whole += u.held and (u.x, u.y) == pytest.approx((e.x, e.y), abs=1e-6)
+    assert whole >= 14
+    assert math.sqrt(np.mean(err[True])) < 0.7 * math.sqrt(np.mean(err[False])), err
+
+
+def test_a_stroke_is_not_stacked_and_a_slow_one_beats_the_single_pulse_bound(loc):
+    # (a stack reported for a moving finger would lag it: 1.0 x the bound when stacks of 4 were)
+    film, L = loc
+    model = L.model
+    rng = np.random.default_rng(13)
+    e2, b2 = [], []
+    for y in (30.0, 50.0, 70.0):
+        xs = np.arange(15.0, 85.0, 2.0)  # a pulse per 2 mm hair at 10 mm/s
+        ys = np.full_like(xs, y)
+        a = film.split(xs, ys) + rng.normal(0, 1 / 300, (xs.size, 4))
+        r = L.locate(a, 1 / 300)
+        c = model.crlb(xs, ys, 300.0)
+        tr = Tracker(TrackerConfig(min_hits=1), locator=L)
+        for k in range(xs.size):
+            ups, _ = tr.update(k * 2000, RATE, float(r.x[k]), float(r.y[k]),
+                               (float(r.vxx[k]), float(r.vxy[k]), float(r.vyy[k])), a[k], (1 / 300,) * 4)
+            if k >= 5:
+                e2.append((ups[-1].x - xs[k]) ** 2 + (ups[-1].y - ys[k]) ** 2)
+                b2.append(c[k, 0, 0] + c[k, 1, 1])
+    assert math.sqrt(np.mean(e2) / np.mean(b2)) < 0.9
+
+
+def test_stage_stacks_held_presses_from_the_touches_amplitudes(loc):
+    from bioai2d.messages import Spike
+    from bioai2d_plugins.locator import Locator
+
+    film, _ = loc
+    lstage = Locator(Locator.Params(method="bayes"), StageContext(node="locator"))
+    tstage = TrackerStage(TrackerStage.Params(stack=True, min_hits=1), StageContext(node="tracker"))
+    plain = TrackerStage(TrackerStage.Params(min_hits=1), StageContext(node="tracker"))
+    rng = np.random.default_rng(14)
+    a = film.split(np.full(20, 6.0), np.full(20, 40.0)) * 4e-3 + rng.normal(0, 4e-3 / 300, (20, 4))
+    amps = []
+    for k in range(20):
+        sp = Spike(index=1000 + 500 * k, rate=RATE, amplitudes=tuple(a[k]), noise=2e-5,
+                   channel_noise=(4e-3 / 300,) * 4, pulse_snr=300.0)
+        (_, t), = lstage.process("spike", sp)
+        assert len(t.amplitudes) == 4 and len(t.channel_noise) == 4
+        amps.append(t.amplitudes)
+        got = list(tstage.process("touch", t))
+        ref = list(plain.process("touch", t))
+    e = lstage.kernel.locate_one(np.sum(amps, axis=0), [math.sqrt(20) * 4e-3 / 300] * 4)
+    assert (got[-1][1].x, got[-1][1].y) == pytest.approx((e.x, e.y), abs=1e-6) and got[-1][1].held
+    assert (ref[-1][1].x, ref[-1][1].y) != pytest.approx((e.x, e.y), abs=1e-3)
+
+
+_any = st.one_of(st.floats(-1.0, 1.0), st.sampled_from([0.0, np.nan, np.inf, -np.inf, 1e300, 5e-324]))
+
+
+@settings(max_examples=60, deadline=None)
+@given(pulses=st.lists(st.tuples(st.floats(0, 100), st.floats(0, 100), st.lists(_any, min_size=4, max_size=4),
+                                 st.lists(_any, min_size=4, max_size=4)), min_size=1, max_size=12))
+def test_stacking_never_emits_non_finite_values(loc, pulses):
+    film, _ = loc
+    L = TouchLocator(model_for_film(film), "bayes")
+    tr = Tracker(TrackerConfig(min_hits=1), locator=L)
+    out = []
+    for k, (x, y, a, s) in enumerate(pulses):
+        ups, _ = tr.update(k * 300, RATE, x, y, (4.0, 0.0, 4.0), a, [abs(v) for v in s])
+        out += ups
+    out += tr.flush(RATE)
+    for u in out:
+        assert all(math.isfinite(v) for v in (u.x, u.y, u.vx, u.vy, u.sigma, u.speed))

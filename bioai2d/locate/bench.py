@@ -95,11 +95,18 @@ def evaluate(loc: TouchLocator, truth_film, crlb_model, snr: float, grid: int, t
     pad = region(np.ones(X.size, bool))
     inn = region(inner)
     ratio_pos = pos_rmse / np.sqrt(crlb2)
+    # the yardstick for `worst`: an efficient, unbiased estimator (errors drawn
+    # from N(0, CRLB) at each position, the same trials) shows this worst
+    # per-position ratio from sampling alone
+    Lc = np.linalg.cholesky(c + 1e-18 * np.eye(2))
+    ref = np.einsum("pab,ptb->pta", Lc, np.random.default_rng(12345).normal(size=(X.size, trials, 2)))
+    ref_pos = np.sqrt(np.mean(np.sum(ref * ref, axis=-1), axis=1) / crlb2)
     out = {
         "rmse": pad[0], "rmse_crlb": pad[1], "p95": pad[2], "crlb": pad[3], "pixels": PAD_AREA / pad[0] ** 2,
         "rmse_in": inn[0], "rmse_crlb_in": inn[1], "p95_in": inn[2], "crlb_in": inn[3],
         "pixels_in": PAD_AREA / inn[0] ** 2, "worst_in": float(np.nanmax(ratio_pos[inner])),
         "within_1p1_in": float(np.mean(ratio_pos[inner] <= 1.1)),
+        "worst_ref_in": float(np.max(ref_pos[inner])), "within_1p1_ref_in": float(np.mean(ref_pos[inner] <= 1.1)),
         "dropped": float(1.0 - ok.mean()), "batch_us": batch_us,
         "pos_rmse": pos_rmse.reshape(grid, grid), "pos_crlb": np.sqrt(crlb2).reshape(grid, grid),
     }
@@ -109,17 +116,17 @@ def evaluate(loc: TouchLocator, truth_film, crlb_model, snr: float, grid: int, t
 
 
 ROW = ("{method:<13s}{table:>6s}{snr:>6.0f} | {rmse:7.2f}{rmse_crlb:7.2f}{p95:7.2f}{pixels:8.0f} | "
-       "{rmse_in:7.2f}{rmse_crlb_in:7.2f}{worst_in:7.2f}{p95_in:7.2f}{pixels_in:8.0f} |{us:8.1f}")
+       "{rmse_in:7.2f}{rmse_crlb_in:7.2f}{worst_in:7.2f}{worst_ref_in:6.2f}{p95_in:7.2f}{pixels_in:8.0f} |{us:8.1f}")
 HEAD = (f"{'method':<13s}{'table':>6s}{'SNR':>6s} | {'RMSE':>7s}{'/CRLB':>7s}{'p95':>7s}{'pixels':>8s} | "
-        f"{'RMSE':>7s}{'/CRLB':>7s}{'worst':>7s}{'p95':>7s}{'pixels':>8s} |{'us/spk':>8s}")
-HEAD0 = f"{'':<25s} | {'whole pad (mm)':<29s} | {'interior [10,90]^2 (mm)':<36s} |"
+        f"{'RMSE':>7s}{'/CRLB':>7s}{'worst':>7s}{'(ref)':>6s}{'p95':>7s}{'pixels':>8s} |{'us/spk':>8s}")
+HEAD0 = f"{'':<25s} | {'whole pad (mm)':<29s} | {'interior [10,90]^2 (mm)':<42s} |"
 
 
 def _print_row(method: str, table: str, snr: float, r: dict[str, Any]) -> None:
     print(ROW.format(method=method, table=table, snr=snr, **{k: r.get(k, math.nan) for k in
                                                               ("rmse", "rmse_crlb", "p95", "pixels", "rmse_in",
-                                                               "rmse_crlb_in", "worst_in", "p95_in", "pixels_in",
-                                                               "us")}))
+                                                               "rmse_crlb_in", "worst_in", "worst_ref_in", "p95_in",
+                                                               "pixels_in", "us")}))
 
 
 def synthetic_calibration(truth_film, base_profile, grid: int = 9, pulses: int = 8, snr: float = 300.0,
@@ -140,11 +147,13 @@ def synthetic_calibration(truth_film, base_profile, grid: int = 9, pulses: int =
     return Calibration(base_spec(base_profile), X, Y, np.array(fr), np.array(se), np.array(n))
 
 
-def _combined(model, film, snr: float, rng, n_pulses=(1, 4, 8, 16, 32), grid: int = 10, trials: int = 20):
-    """Held presses: n pulses at one point through the tracker, its final position."""
+def _combined(model, film, snr: float, rng, n_pulses=(1, 4, 8, 16, 32), grid: int = 10, trials: int = 20,
+              method: str = "ml", stack: bool = False):
+    """Held presses: n pulses at one point through the tracker, its final position
+    (``stack``: the tracker locates the held press's summed amplitudes)."""
     from .tracker import Tracker, TrackerConfig
 
-    loc = TouchLocator(model, "ml")
+    loc = TouchLocator(model, method)
     X, Y = _positions(film.width, film.height, grid)
     inner = (X >= 10) & (X <= 90) & (Y >= 10) & (Y <= 90)
     c = model.crlb(X, Y, snr)
@@ -157,12 +166,12 @@ def _combined(model, film, snr: float, rng, n_pulses=(1, 4, 8, 16, 32), grid: in
             a = film.split(np.full(n * trials, x0), np.full(n * trials, y0)) + rng.normal(0, 1 / snr, (n * trials, 4))
             r = loc.locate(a, 1 / snr)
             for t in range(trials):
-                tr = Tracker(TrackerConfig(min_hits=1, gap=10.0))
+                tr = Tracker(TrackerConfig(min_hits=1, gap=10.0), locator=loc if stack else None)
                 last = None
                 for k in range(n):
                     i = t * n + k
                     ups, _ = tr.update(k * 400, rate, float(r.x[i]), float(r.y[i]),
-                                       (float(r.vxx[i]), float(r.vxy[i]), float(r.vyy[i])))
+                                       (float(r.vxx[i]), float(r.vxy[i]), float(r.vyy[i])), a[i], (1 / snr,) * 4)
                     if ups:
                         last = ups[-1]
                 err2[p, t] = (last.x - x0) ** 2 + (last.y - y0) ** 2
@@ -175,13 +184,13 @@ def _combined(model, film, snr: float, rng, n_pulses=(1, 4, 8, 16, 32), grid: in
 
 
 def _strokes(model, film, snr: float, rng, speeds=(10.0, 20.0, 50.0, 100.0, 200.0), pitch: float = 2.0,
-             accel=(500.0, 3000.0)):
+             accel=(500.0, 3000.0), method: str = "ml", stack: bool = False):
     """Strokes across the interior (one pulse per hair crossed): the tracker's
     position at each pulse (after the first 5) against the truth, and the
     single-pulse bound along the path."""
     from .tracker import Tracker, TrackerConfig
 
-    loc = TouchLocator(model, "ml")
+    loc = TouchLocator(model, method)
     rate = 10000.0
     lines = [((15.0, y), (85.0, y)) for y in (20.0, 35.0, 50.0, 65.0, 80.0)]
     lines += [((x, 15.0), (x, 85.0)) for x in (20.0, 35.0, 50.0, 65.0, 80.0)]
@@ -198,11 +207,11 @@ def _strokes(model, film, snr: float, rng, speeds=(10.0, 20.0, 50.0, 100.0, 200.
                     a = film.split(xs, ys) + rng.normal(0, 1 / snr, (n, 4))
                     r = loc.locate(a, 1 / snr)
                     c = model.crlb(xs, ys, snr)
-                    tr = Tracker(TrackerConfig(accel=q, min_hits=1, gap=10.0))
+                    tr = Tracker(TrackerConfig(accel=q, min_hits=1, gap=10.0), locator=loc if stack else None)
                     dt = pitch / v
                     for k in range(n):
                         ups, _ = tr.update(int(round(k * dt * rate)), rate, float(r.x[k]), float(r.y[k]),
-                                           (float(r.vxx[k]), float(r.vxy[k]), float(r.vyy[k])))
+                                           (float(r.vxx[k]), float(r.vxy[k]), float(r.vyy[k])), a[k], (1 / snr,) * 4)
                         if k >= 5 and ups:
                             t = ups[-1]
                             e2.append((t.x - xs[k]) ** 2 + (t.y - ys[k]) ** 2)
@@ -211,6 +220,39 @@ def _strokes(model, film, snr: float, rng, speeds=(10.0, 20.0, 50.0, 100.0, 200.
             rm = math.sqrt(float(np.mean(e2)))
             out[(q, v)] = {"rmse": rm, "rmse_crlb1": rm / math.sqrt(float(np.mean(b2))),
                            "single": math.sqrt(float(np.mean(single))), "pixels": PAD_AREA / rm ** 2}
+    return out
+
+
+def _circles(model, film, snr: float, rng, speeds=(10.0, 50.0, 100.0, 200.0), radius: float = 25.0,
+             pitch: float = 2.0, method: str = "ml"):
+    """Circular strokes about the centre (they turn all the time: the test of a
+    smooth-motion model's lag), scored like :func:`_strokes`."""
+    from .tracker import Tracker, TrackerConfig
+
+    loc = TouchLocator(model, method)
+    rate = 10000.0
+    out = {}
+    for v in speeds:
+        e2, b2, single = [], [], []
+        for rep in range(6):
+            n = int(2 * math.pi * radius / pitch)
+            u = np.arange(n) / n * 2 * math.pi + rep
+            xs, ys = 50.0 + radius * np.cos(u), 50.0 + radius * np.sin(u)
+            r = loc.locate(film.split(xs, ys) + rng.normal(0, 1 / snr, (n, 4)), 1 / snr)
+            c = model.crlb(xs, ys, snr)
+            tr = Tracker(TrackerConfig(min_hits=1, gap=10.0))
+            dt = pitch / v
+            for k in range(n):
+                ups, _ = tr.update(int(round(k * dt * rate)), rate, float(r.x[k]), float(r.y[k]),
+                                   (float(r.vxx[k]), float(r.vxy[k]), float(r.vyy[k])))
+                if k >= 5 and ups:
+                    t = ups[-1]
+                    e2.append((t.x - xs[k]) ** 2 + (t.y - ys[k]) ** 2)
+                    b2.append(c[k, 0, 0] + c[k, 1, 1])
+                    single.append((r.x[k] - xs[k]) ** 2 + (r.y[k] - ys[k]) ** 2)
+        rm = math.sqrt(float(np.mean(e2)))
+        out[v] = {"rmse": rm, "rmse_crlb1": rm / math.sqrt(float(np.mean(b2))),
+                  "single": math.sqrt(float(np.mean(single)))}
     return out
 
 
@@ -317,7 +359,8 @@ def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128,
         ("ratio3", "-", TouchLocator(model, "ratio3")),
     ]
     methods += [("isoline", str(t), TouchLocator(model, "isoline", table=t)) for t in tables]
-    methods += [("ml", "128", TouchLocator(model, "ml", table=128))]
+    methods += [("ml", "128", TouchLocator(model, "ml", table=128)),
+                ("bayes", "128", TouchLocator(model, "bayes", table=128))]
     maps = {}
     if "uniform" in want:
         print(f"bench locate: uniform film ({prof.name} profile), {grid}x{grid} positions x {trials} pulses, "
@@ -329,21 +372,27 @@ def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128,
                 r = evaluate(loc, film, model, snr, grid, trials, rng)
                 results[("uniform", name, table, snr)] = r
                 _print_row(name, table, snr, r)
-                if snr == 300.0 and name in ("ml", "isoline") and (table in ("128", "-") or name not in maps):
+                if snr == 300.0 and name in ("ml", "isoline", "bayes") and (table in ("128", "-") or name not in maps):
                     maps[name] = r
             print()
         ml = [results[("uniform", "ml", "128", s)] for s in snrs if s >= 300]
+        by = [results[("uniform", "bayes", "128", s)] for s in snrs if s >= 300]
         # isoline at 128 (the stage's default table) if benched, else the finest table asked for
         iso_t = "128" if ("uniform", "isoline", "128", snrs[0]) in results else max(
             (t for (_, n, t, _) in results if n == "isoline"), key=int, default="128")
         iso = [results[("uniform", "isoline", iso_t, s)] for s in snrs if s >= 300]
         if ml:
             print("targets (uniform, interior; SNR >= 300):")
-            for s, m_, i_ in zip([s for s in snrs if s >= 300], ml, iso):
+            for s, m_, b_, i_ in zip([s for s in snrs if s >= 300], ml, by, iso):
                 print(f"  SNR {s:5.0f}: ml RMSE/CRLB {m_['rmse_crlb_in']:.3f} (worst position {m_['worst_in']:.2f}, "
-                      f"{100 * m_['within_1p1_in']:.0f}% of positions within 1.1x); isoline/{iso_t} "
-                      f"{i_['rmse_crlb_in']:.3f} (worst {i_['worst_in']:.2f}); speed ml/isoline "
-                      f"{m_['us'] / i_['us']:.1f}x per spike, {m_['batch_us'] / i_['batch_us']:.1f}x batched")
+                      f"{100 * m_['within_1p1_in']:.0f}% of positions within 1.1x); bayes {b_['rmse_crlb_in']:.3f} "
+                      f"(worst {b_['worst_in']:.2f}, {100 * b_['within_1p1_in']:.0f}% within); an efficient "
+                      f"estimator's sampling: worst {m_['worst_ref_in']:.2f}, {100 * m_['within_1p1_ref_in']:.0f}% "
+                      f"within")
+                print(f"  {'':11s}isoline/{iso_t} {i_['rmse_crlb_in']:.3f} (worst {i_['worst_in']:.2f}); per spike "
+                      f"(us): isoline {i_['us']:.1f}, ml {m_['us']:.1f} ({m_['us'] / i_['us']:.1f}x), bayes "
+                      f"{b_['us']:.1f} ({b_['us'] / i_['us']:.1f}x); batched: ml/isoline "
+                      f"{m_['batch_us'] / i_['batch_us']:.1f}x, bayes/isoline {b_['batch_us'] / i_['batch_us']:.1f}x")
         print()
     if "nonuniform" in want:
         ring = load_profile(Path(DEFAULT_PROFILE_PATH).parent / "coffee_ring.yaml")
@@ -361,30 +410,43 @@ def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128,
         for snr in [s for s in snrs if s in (100.0, 300.0, 1000.0)] or list(snrs):
             # the locator's model: the nominal film alone, calibrated, or (the reference) the true film
             for label, mdl in (("alone", model), ("calib", cal_model), ("truth", true_model)):
-                for name in ("ratio", "ratio3", "isoline", "ml"):
+                for name in ("ratio", "ratio3", "isoline", "ml", "bayes"):
+                    if name == "bayes" and label == "alone":
+                        continue
                     loc = TouchLocator(mdl, name, table=128)
                     r = evaluate(loc, true_film, true_model, snr, grid, max(trials // 2, 20), rng, timing=False)
                     results[("nonuniform", label, name, snr)] = r
                     _print_row(f"{name}", label, snr, r)
-                    if snr == 300.0 and name == "ml" and label == "calib":
-                        maps["ml_cal"] = r
+                    if snr == 300.0 and name == "bayes" and label == "calib":
+                        maps["bayes_cal"] = r
             print()
     if "combined" in want:
-        print("bench locate: several pulses combined by the tracker (uniform film, ml touches, SNR 300)")
-        comb = _combined(model, film, 300.0, rng)
-        results["held"] = comb
-        print(f"  held press, n pulses:  {'n':>4s} {'RMSE':>7s} {'/CRLB1':>7s} {'pixels':>8s} | interior "
-              f"{'RMSE':>7s} {'/CRLB1':>7s} {'pixels':>8s}")
-        for n, r in comb.items():
-            print(f"  {'':21s}{n:4d} {r['rmse']:7.2f} {r['rmse_crlb1']:7.2f} {r['pixels']:8.0f} |          "
-                  f"{r['rmse_in']:7.2f} {r['rmse_crlb1_in']:7.2f} {r['pixels_in']:8.0f}")
-        st = _strokes(model, film, 300.0, rng)
-        results["strokes"] = st
-        print(f"  strokes in [15,85]^2 (a pulse per 2 mm hair): {'accel':>6s} {'speed':>6s} {'RMSE':>7s} "
-              f"{'/CRLB1':>7s} {'single':>7s} {'pixels':>8s}")
-        for (q, v), r in st.items():
-            print(f"  {'':46s}{q:6.0f} {v:6.0f} {r['rmse']:7.2f} {r['rmse_crlb1']:7.2f} {r['single']:7.2f} "
-                  f"{r['pixels']:8.0f}")
+        print("bench locate: several pulses combined by the tracker (uniform film, SNR 300; CRLB1 = the "
+              "single-pulse bound at the same positions; pixels = 1e4 mm^2 / RMSE^2)")
+        for meth, stack in (("ml", False), ("bayes", False), ("bayes", True)):
+            comb = _combined(model, film, 300.0, rng, method=meth, stack=stack,
+                             n_pulses=(1, 4, 8, 16, 32, 64) if stack else (1, 4, 8, 16, 32))
+            results[("held", meth, stack)] = comb
+            label = f"{meth} touches" + (", stacked" if stack else ", IMM   ")
+            print(f"  held press, {label}: {'n':>4s} {'RMSE':>7s} {'/CRLB1':>7s} {'pixels':>8s} | interior "
+                  f"{'RMSE':>7s} {'/CRLB1':>7s} {'pixels':>8s}")
+            for n, r in comb.items():
+                print(f"  {'':37s}{n:4d} {r['rmse']:7.2f} {r['rmse_crlb1']:7.2f} {r['pixels']:8.0f} |          "
+                      f"{r['rmse_in']:7.2f} {r['rmse_crlb1_in']:7.2f} {r['pixels_in']:8.0f}")
+        for meth in ("ml", "bayes"):
+            st = _strokes(model, film, 300.0, rng, method=meth)
+            results[("strokes", meth)] = st
+            print(f"  straight strokes in [15,85]^2 ({meth} touches, a pulse per 2 mm hair): {'accel':>6s} {'speed':>6s} "
+                  f"{'RMSE':>7s} {'/CRLB1':>7s} {'single':>7s} {'pixels':>8s}")
+            for (q, v), r in st.items():
+                print(f"  {'':61s}{q:6.0f} {v:6.0f} {r['rmse']:7.2f} {r['rmse_crlb1']:7.2f} {r['single']:7.2f} "
+                      f"{r['pixels']:8.0f}")
+        ci = _circles(model, film, 300.0, rng)
+        results["circles"] = ci
+        print(f"  circles of radius 25 mm about the centre (ml touches): {'speed':>6s} {'RMSE':>7s} {'/CRLB1':>7s} "
+              f"{'single':>7s}   (centripetal accel v^2/25)")
+        for v, r in ci.items():
+            print(f"  {'':55s}{v:6.0f} {r['rmse']:7.2f} {r['rmse_crlb1']:7.2f} {r['single']:7.2f}")
         for snr_c in (300.0, 1000.0):
             sw = _crossings(model, film, snr_c)
             results[("crossing", snr_c)] = sw
@@ -405,13 +467,13 @@ def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128,
         from ..png import write_png
         from .png import panels
 
-        order = [k for k in ("ml", "isoline", "ml_cal") if k in maps]
+        order = [k for k in ("ml", "bayes", "isoline", "bayes_cal") if k in maps]
         imgs = [maps[order[0]]["pos_crlb"]] + [maps[k]["pos_rmse"] for k in order]
         hi = float(np.nanpercentile(np.concatenate([m.ravel() for m in imgs]), 95))
         path = write_png(png, panels(imgs, 0.0, hi, scale=max(1, 240 // grid)))
         print(f"wrote {path}: per-position radial error at SNR 300, left to right: the CRLB, "
-              + ", ".join({"ml": "ml RMSE", "isoline": "isoline/128 RMSE",
-                           "ml_cal": "ml RMSE on the coffee-ring film, calibrated"}[k] for k in order)
+              + ", ".join({"ml": "ml RMSE", "bayes": "bayes RMSE", "isoline": "isoline/128 RMSE",
+                           "bayes_cal": "bayes RMSE on the coffee-ring film, calibrated"}[k] for k in order)
               + f"; colour scale 0 (purple) .. {hi:.1f} mm (yellow), y up, x right")
         results["png"] = str(path)
     return results

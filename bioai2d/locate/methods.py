@@ -26,6 +26,14 @@ All methods share the forward model ``a_k = A f_k(x, y) + n_k``
   estimate. It uses all three degrees of freedom of the four fractions (the
   ratio methods use two combinations of them), and weighs each channel by its
   own noise. The mirror continuation of the model lets it step over an edge.
+* ``bayes``: ``ml``'s fit, then the posterior mean and covariance of the
+  position on a small grid around it (:meth:`TouchLocator._posterior`):
+  the pulse size marginalised, the prior Jeffreys' for the position on the
+  pad (``1/sqrt(det CRLB)``; 0 off the pad). Where the likelihood is Gaussian
+  it equals ``ml``; 10-15 mm from the rim at SNR 300, where the ratios flatten
+  into the edge within ~2 sigma and the ML's errors have an outward tail, it
+  is the one that stays within 1.1x the bound (a Bayes estimator: slightly
+  biased inwards there). docs/locate.md has the figures.
 
 Screening (every method): a non-finite amplitude or noise (``non_finite``), a
 sum below ``min_sum`` or below ``min_snr`` times its own noise (``too_small``:
@@ -66,8 +74,10 @@ REASONS = ("ok", "non_finite", "too_small", "sign_mixed", "saturated")
 OFF_PAD, NEAR_ELECTRODE, POOR_FIT, SAT_FIT, OVERLAP = 1, 2, 4, 8, 16
 FLAGS = ((OFF_PAD, "off_pad"), (NEAR_ELECTRODE, "near_electrode"), (POOR_FIT, "poor_fit"), (SAT_FIT, "saturated"),
          (OVERLAP, "overlap"))
-METHODS = ("ratio", "ratio_approx", "ratio3", "isoline", "ml")
-Method = Literal["ratio", "ratio_approx", "ratio3", "isoline", "ml"]
+METHODS = ("ratio", "ratio_approx", "ratio3", "isoline", "ml", "bayes")
+Method = Literal["ratio", "ratio_approx", "ratio3", "isoline", "ml", "bayes"]
+#: the methods that fit the model by maximum likelihood (bayes refines ml's fit)
+FITTED = ("ml", "bayes")
 
 #: Sums below this (V) are numerically zero.
 MIN_SUM = 1e-12
@@ -306,7 +316,7 @@ class TouchLocator:
             if film is None:
                 raise ConfigError("locator: ratio_approx needs the profile's film (it uses its branch resistances)")
             self.curves = approx_curves(film)
-        if method in ("isoline", "ml"):
+        if method in ("isoline", "ml", "bayes"):
             self.table = _table(model, table)
 
     # -------------------------------------------------------------- screening
@@ -324,7 +334,7 @@ class TouchLocator:
         b = a0 * sign[..., None]  # the pulse as if positive
         s_noise = np.sqrt(np.sum(sig0 * sig0, axis=-1))
         too_small = (np.abs(s) <= self.min_sum) | (np.abs(s) <= self.min_snr * s_noise)
-        if self.method == "ml":
+        if self.method in FITTED:
             mixed = np.any(b < -self.mixed_k * sig0, axis=-1)
         elif self.method == "ratio3":
             mixed = np.any(b <= 0, axis=-1)  # 1/V needs every share positive
@@ -339,7 +349,7 @@ class TouchLocator:
                     sat_ch |= np.where(np.isfinite(p), np.abs(p), 0.0) >= self.saturation
         n_sat = sat_ch.sum(axis=-1)
         saturated = n_sat > 0
-        if self.method == "ml":
+        if self.method in FITTED:
             saturated = n_sat > 1  # one railed channel: fit the other three
         reason = np.full(a.shape[:-1], OK, dtype=np.int8)
         reason[saturated] = SATURATED
@@ -373,6 +383,9 @@ class TouchLocator:
             else:
                 w = np.where(sat_ch.reshape(-1, 4)[idx], 0.0, 1.0 / (ss * ss))
                 res = self._ml(bb, ss, w)
+                if self.method == "bayes":
+                    fit_xy = res[0], res[1]
+                    res = self._posterior(bb, w, res)
                 flags[idx] |= np.where(sat_ch.reshape(-1, 4)[idx].any(axis=1), SAT_FIT, 0).astype(np.int16)
             x, y, vxx, vxy, vyy, amp, chi2, fl = res
             good = np.isfinite(x) & np.isfinite(y) & np.isfinite(vxx) & np.isfinite(vxy) & np.isfinite(vyy)
@@ -383,6 +396,9 @@ class TouchLocator:
             okf = okf.copy()
             okf[bad] = False
             near = self.model.electrode_distance(out["x"][idx], out["y"][idx]) < self.near_radius
+            if self.method == "bayes":
+                # (the prior pulls a touch on an electrode inwards; the fit says where it is)
+                near |= self.model.electrode_distance(*fit_xy) < self.near_radius
             flags[idx] |= np.where(near, NEAR_ELECTRODE, 0).astype(np.int16)
             rflat = reason.reshape(-1).copy()
             rflat[bad] = TOO_SMALL  # (cannot happen with finite, screened input; never NaN out)
@@ -503,6 +519,7 @@ class TouchLocator:
             step = step * np.minimum(1.0, 10.0 / np.maximum(sl, 1e-300))[:, None]
             done = np.zeros(ia.size, dtype=bool)
             accepted = np.zeros(ia.size, dtype=bool)
+            taken = step.copy()  # each pulse's accepted step (its own, whatever else is in the batch)
             for _h in range(4):  # step halving until the cost drops
                 xn, yn = x[ia] + step[:, 0], y[ia] + step[:, 1]
                 fn, fxn, fyn = m.evaluate(xn, yn)
@@ -515,11 +532,12 @@ class TouchLocator:
                     x[k], y[k] = xn[take], yn[take]
                     f[k], fx[k], fy[k] = fn[take], fxn[take], fyn[take]
                     A[k], r[k], cost[k] = An[take], rn[take], cn[take]
+                    taken[take] = step[take]
                     accepted |= take
                 if accepted.all():
                     break
                 step = step * 0.5
-            conv = (np.hypot(step[:, 0], step[:, 1]) < tol[ia]) | ~accepted
+            conv = (np.hypot(taken[:, 0], taken[:, 1]) < tol[ia]) | ~accepted
             done |= conv
             active[ia[done]] = False
         xf, yf, _, _ = m.fold(x, y)
@@ -534,6 +552,177 @@ class TouchLocator:
         poor = chi2 > self.chi2_max
         fl = np.where(off, OFF_PAD, 0) | np.where(poor, POOR_FIT, 0)
         return xf, yf, C[:, 0, 0], C[:, 0, 1], C[:, 1, 1], A, chi2, fl
+
+    # the posterior mean (bayes), around ml's fit
+    def _posterior(self, b, w, res):
+        """ml's fit -> the posterior mean and covariance of the position, on a
+        ``POST_N x POST_N`` grid around it (see :data:`POST_N` and :class:`PosteriorTables`)."""
+        x, y, vxx, vxy, vyy, A, chi2, fl = res
+        T = _post_tables(self.model)
+        step = 2048  # (in chunks: the grid's gather is ~13 kB per pulse)
+        parts = [_posterior_core(T, b[i:i + step], w[i:i + step], x[i:i + step], y[i:i + step], vxx[i:i + step],
+                                 vyy[i:i + step]) for i in range(0, x.shape[0], step)]
+        mx, my, cxx, cxy, cyy, good = (np.concatenate(z) for z in zip(*parts)) if parts else (x, y, vxx, vxy, vyy,
+                                                                                              np.isfinite(x))
+        out = [np.where(good, val, v0) for val, v0 in ((mx, x), (my, y), (cxx, vxx), (cxy, vxy), (cyy, vyy))]
+        return (*out, A, chi2, fl)
+
+
+def _posterior_core(T: PosteriorTables, b, w, x, y, vxx, vyy):
+    """(p, 4) amplitudes and weights, (p,) ml's estimates and variances -> the
+    posterior's mean, covariance and where it is usable (finite, some mass)."""
+    n = POST_N
+    ok = np.isfinite(vxx) & np.isfinite(vyy)
+    hx = np.where(ok, np.clip(POST_SPAN * np.sqrt(np.where(ok, np.maximum(vxx, 0.0), 0.0)), POST_MIN, POST_MAX),
+                  POST_MAX)
+    hy = np.where(ok, np.clip(POST_SPAN * np.sqrt(np.where(ok, np.maximum(vyy, 0.0), 0.0)), POST_MIN, POST_MAX),
+                  POST_MAX)
+    x0, x1 = np.clip(x - hx, 0.0, T.width), np.clip(x + hx, 0.0, T.width)
+    y0, y1 = np.clip(y - hy, 0.0, T.height), np.clip(y + hy, 0.0, T.height)
+    gx = x0[:, None] + (x1 - x0)[:, None] * T.t  # (p, n)
+    gy = y0[:, None] + (y1 - y0)[:, None] * T.t
+    # bilinear in the tables: separable indices, one gather of the four corners
+    fx_ = np.minimum(gx * T.inv_hx, T.nx - 1.0)
+    fy_ = np.minimum(gy * T.inv_hy, T.ny - 1.0)
+    i = np.minimum(fx_.astype(np.intp), T.nx - 2)
+    j = np.minimum(fy_.astype(np.intp), T.ny - 2)
+    u = (fx_ - i)[:, :, None]
+    v = (fy_ - j)[:, None, :]
+    k = (i * T.ny)[:, :, None] + j[:, None, :]  # (p, n, n)
+    uv = u * v
+    wc = np.stack([1.0 - u - v + uv, v - uv, u - uv, uv], axis=-1)  # corners (0,0) (0,1) (1,0) (1,1)
+    g = np.einsum("pijcd,pijc->pijd", T.G[k[..., None] + T.corners], wc)
+    f = g[..., :4]
+    num = np.einsum("pijk,pk->pij", f, w * b)
+    den = np.maximum(np.einsum("pijk,pk->pij", f * f, w), 1e-300)
+    # -2 log of the likelihood with the pulse size A profiled out, up to a
+    # constant: -(sum w b f)^2 / sum w f^2; marginalising A (flat prior) adds
+    # den^-1/2; then the prior
+    nll = -num * num / den
+    lp = -0.5 * (nll - np.min(nll, axis=(1, 2), keepdims=True)) - 0.5 * np.log(den) + g[..., 4]
+    lp = np.where(np.isfinite(lp), lp, -np.inf)
+    top = np.max(lp, axis=(1, 2), keepdims=True)
+    q = np.exp(lp - np.where(np.isfinite(top), top, 0.0))
+    tot = np.sum(q, axis=(1, 2))
+    good = ok & np.isfinite(tot) & (tot > 0)
+    q = q / np.where(good, tot, 1.0)[:, None, None]
+    qx = np.sum(q, axis=2)  # marginals over the grid's x and y values
+    qy = np.sum(q, axis=1)
+    mx = np.sum(qx * gx, axis=1)
+    my = np.sum(qy * gy, axis=1)
+    dx, dy = gx - mx[:, None], gy - my[:, None]
+    # + the grid's own resolution (a posterior narrower than a step still has
+    # a step's uncertainty)
+    cxx = np.sum(qx * dx * dx, axis=1) + ((x1 - x0) * (1.0 / (n - 1))) ** 2 / 12.0
+    cyy = np.sum(qy * dy * dy, axis=1) + ((y1 - y0) * (1.0 / (n - 1))) ** 2 / 12.0
+    cxy = np.einsum("pij,pi,pj->p", q, dx, dy)
+    return mx, my, cxx, cxy, cyy, good
+
+
+def _posterior_one(T: PosteriorTables, b, w, x: float, y: float, vxx: float, vyy: float):
+    """:func:`_posterior_core` for one pulse: the same grid and arithmetic with
+    the scalar set-up in Python and the fewest numpy calls (each costs ~1-5 us
+    however small its array; this is the stage's per-spike path)."""
+    n = POST_N
+    hx = min(max(POST_SPAN * math.sqrt(max(vxx, 0.0)), POST_MIN), POST_MAX)
+    hy = min(max(POST_SPAN * math.sqrt(max(vyy, 0.0)), POST_MIN), POST_MAX)
+    x0, x1 = min(max(x - hx, 0.0), T.width), min(max(x + hx, 0.0), T.width)
+    y0, y1 = min(max(y - hy, 0.0), T.height), min(max(y + hy, 0.0), T.height)
+    g = T.t2 * np.array([[x1 - x0], [y1 - y0]]) + np.array([[x0], [y0]])  # (2, n): the grid's x and y values
+    fr = np.minimum(g * T.inv_h, T.lim1)
+    ij = np.minimum(fr.astype(np.intp), T.lim2)
+    uv = fr - ij
+    wt = np.stack([1.0 - uv, uv], axis=-1)  # (2, n, 2): per axis, per value, the two nodes' weights
+    k = (ij[0] * T.ny)[:, None] + ij[1]  # (n, n)
+    gg = np.einsum("abcdk,ac,bd->abk", T.G[k[:, :, None, None] + T.quad], wt[0], wt[1])  # (n, n, 5)
+    f = gg[..., :4]
+    wv = np.array(w)
+    num = f @ (wv * np.array(b))
+    den = np.maximum((f * f) @ wv, 1e-300)
+    lp = (0.5 / den) * (num * num) - 0.5 * np.log(den) + gg[..., 4]
+    q = np.exp(lp - lp.max())
+    tot = float(q.sum())
+    if not (tot > 0 and math.isfinite(tot)):
+        return None
+    gx, gy = g[0], g[1]
+    qx = q.sum(axis=1) / tot
+    qy = q.sum(axis=0) / tot
+    mx = float(qx @ gx)
+    my = float(qy @ gy)
+    cxx = float(qx @ (gx * gx)) - mx * mx + ((x1 - x0) / (n - 1)) ** 2 / 12.0
+    cyy = float(qy @ (gy * gy)) - my * my + ((y1 - y0) / (n - 1)) ** 2 / 12.0
+    cxy = float(gx @ q @ gy) / tot - mx * my
+    if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(cxx) and math.isfinite(cyy)
+            and math.isfinite(cxy)):
+        return None
+    return mx, my, (max(cxx, 0.0), cxy, max(cyy, 0.0))
+
+
+#: bayes: the posterior is evaluated on POST_N x POST_N points over +-POST_SPAN
+#: of ml's sigma per axis (at least POST_MIN, at most POST_MAX mm), clipped to
+#: the pad (its support: the prior is 0 off it). 9 x 9 over +-4 sigma: a step
+#: of one sigma, which integrates a Gaussian posterior to ~1e-4 of sigma; a
+#: 15 x 15 grid changed the bench's figures by < 1 %.
+POST_N = 9
+POST_SPAN = 4.0
+POST_MIN = 1e-3
+POST_MAX = 30.0
+#: the posterior's tables: the model sampled every POST_STEP mm (bilinear between)
+POST_STEP = 0.25
+
+
+class PosteriorTables:
+    """The forward model and the log prior sampled on a regular grid, for
+    ``bayes``'s posterior (a bilinear gather is far cheaper than the bicubic
+    per grid point; at 0.25 mm its error in f is ~1e-7, far below the noise).
+
+    The prior is Jeffreys' for the position with the pulse size A a nuisance:
+    ``sqrt(det I_eff(x, y))``, ``I_eff`` the Fisher information of (x, y) with
+    A profiled out (equal channel noise), i.e. ``1 / sqrt(det CRLB)``: uniform
+    in what the four amplitudes can tell apart, so the flat, poorly resolved
+    rim gets no more weight than it resolves. It is 0 off the pad (the grid
+    never leaves it) and vanishes on the edges (``df/dn = 0``)."""
+
+    def __init__(self, model: ForwardModel, step: float = POST_STEP):
+        W, H = model.width, model.height
+        self.nx = max(int(math.ceil(W / step)) + 1, 3)
+        self.ny = max(int(math.ceil(H / step)) + 1, 3)
+        self.inv_hx = (self.nx - 1) / W
+        self.inv_hy = (self.ny - 1) / H
+        X, Y = np.meshgrid(np.linspace(0, W, self.nx), np.linspace(0, H, self.ny), indexing="ij")
+        f, fx, fy = model.evaluate(X, Y)
+        den = np.sum(f * f, -1)
+        ixx = np.sum(fx * fx, -1) - np.sum(fx * f, -1) ** 2 / den
+        iyy = np.sum(fy * fy, -1) - np.sum(fy * f, -1) ** 2 / den
+        ixy = np.sum(fx * fy, -1) - np.sum(fx * f, -1) * np.sum(fy * f, -1) / den
+        det = np.maximum(ixx * iyy - ixy * ixy, 0.0)
+        # (a floor, so that the edges' zero is a very small, finite prior)
+        lp = 0.5 * np.log(det + 1e-12 * float(det.max()) + 1e-300)
+        # one row per node: f_1..f_4 and the log prior (one gather for both)
+        self.G = np.ascontiguousarray(np.concatenate([f, (lp - lp.max())[..., None]], axis=-1).reshape(-1, 5))
+        self.G.setflags(write=False)
+        self.corners = np.array([0, 1, self.ny, self.ny + 1], dtype=np.intp)
+        self.width, self.height = W, H
+        self.t = np.linspace(0.0, 1.0, POST_N)
+        # (for the one-pulse path)
+        self.t2 = np.stack([self.t, self.t])
+        self.inv_h = np.array([[self.inv_hx], [self.inv_hy]])
+        self.lim1 = np.array([[self.nx - 1.0], [self.ny - 1.0]])
+        self.lim2 = np.array([[self.nx - 2], [self.ny - 2]], dtype=np.intp)
+        self.quad = np.array([[0, 1], [self.ny, self.ny + 1]], dtype=np.intp)
+
+
+_POST: dict[int, tuple[ForwardModel, PosteriorTables]] = {}
+
+
+def _post_tables(model: ForwardModel) -> PosteriorTables:
+    got = _POST.get(id(model))
+    if got is None or got[0] is not model:
+        if len(_POST) >= 8:
+            _POST.pop(next(iter(_POST)))
+        got = (model, PosteriorTables(model))
+        _POST[id(model)] = got
+    return got[1]
 
 
 def _grid_points(model: ForwardModel, n: int = 41):
@@ -595,7 +784,7 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
     sign = -1.0 if s < 0 else 1.0
     b0, b1, b2, b3 = a0 * sign, a1 * sign, a2 * sign, a3 * sign
     meth = L.method
-    if meth == "ml":
+    if meth in FITTED:
         k = L.mixed_k
         if b0 < -k * s0 or b1 < -k * s1 or b2 < -k * s2 or b3 < -k * s3:
             return _NONE[SIGN_MIXED]
@@ -611,7 +800,7 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
         if peak is not None and len(peak) == 4:
             sat = [q or (isf(float(pk)) and abs(float(pk)) >= lim) for q, pk in zip(sat, peak)]
         n_sat = sum(sat)
-        if n_sat > (1 if meth == "ml" else 0):
+        if n_sat > (1 if meth in FITTED else 0):
             return _NONE[SATURATED]
         if not n_sat:
             sat = None
@@ -675,6 +864,11 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
             x, y, amp, cov, chi2 = _ml_one(L, [b0, b1, b2, b3], w, x, y, tol)
             if chi2 > L.chi2_max:
                 flags |= POOR_FIT
+            fit_xy = x, y
+            if meth == "bayes" and isf(cov[0]) and isf(cov[1]) and isf(cov[2]):
+                r = _posterior_one(_post_tables(m), [b0, b1, b2, b3], w, x, y, cov[0], cov[2])
+                if r is not None:
+                    x, y, cov = r
     if not (isf(x) and isf(y) and isf(cov[0]) and isf(cov[1]) and isf(cov[2]) and isf(amp)):
         return _NONE[TOO_SMALL]  # (cannot happen with screened input; never NaN out)
     r = L.near_radius
@@ -682,6 +876,10 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
         if abs(x - ex) < r and abs(y - ey) < r and math.hypot(x - ex, y - ey) < r:
             flags |= NEAR_ELECTRODE
             break
+    if meth == "bayes":  # (the prior pulls a touch on an electrode inwards; the fit says where it is)
+        fx_, fy_ = fit_xy
+        if any(math.hypot(fx_ - ex, fy_ - ey) < r for ex, ey in m.electrode_list):
+            flags |= NEAR_ELECTRODE
     return Estimate(x, y, cov, amp * sign, OK, flags, chi2)
 
 
