@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config")
     _add_set(p)
 
-    p = sub.add_parser("bench", help="benchmarks: process throughput, runtime overhead", add_help=False)
+    p = sub.add_parser("bench", help="benchmarks: scenes, latency, cpu, pareto, all, ... (docs/bench.md)", add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
 
     p = sub.add_parser("plugins", help="list the installed stages, their ports and parameter schema")

@@ -125,6 +125,10 @@ class RuntimeOptions(_Strict):
     queue_capacity: int = Field(default=64, ge=1)
     #: Demand-driven pruning: never call a stage none of whose outputs is wanted.
     prune: bool = True
+    #: Activity gating: stages that declare ``gating`` skip work that cannot
+    #: change their output while the signal is quiet (the spike detector's
+    #: noise correlations); off only to measure what it saves (``bioai2d bench``).
+    gate: bool = True
     #: Watch the config file and hot-reload when it changes (SIGHUP always works).
     watch: bool = True
     watch_interval: float = Field(default=1.0, gt=0)

@@ -88,6 +88,9 @@ class SpikeDetector(Transform):
         super().__init__(params, ctx)
         self._rate: float | None = None
         self._kernel: _Kernel | None = None
+        #: activity gating (the runtime sets it from ``runtime.gate``): the
+        #: kernel estimates noise correlations only when a pulse needs them
+        self.gating = True
 
     def _config(self, rate: float) -> DetectorConfig:
         p = self.params
@@ -129,7 +132,7 @@ class SpikeDetector(Transform):
                     f"got data of shape {msg.data.shape}"
                 )
             self._rate = float(msg.rate)
-            self._kernel = _Kernel(self._config(self._rate), channels=4)
+            self._kernel = _Kernel(self._config(self._rate), channels=4, gate=self.gating)
         elif msg.rate != self._rate:
             raise InputError(
                 f"{self.ctx.node}: sample rate changed from {self._rate:g} to {msg.rate:g} Hz mid-stream"
@@ -157,7 +160,7 @@ class SpikeDetector(Transform):
         if not isinstance(state, DetectorHandover):
             return
         self._rate = state.rate
-        self._kernel = _Kernel(self._config(state.rate), channels=state.state.channels)
+        self._kernel = _Kernel(self._config(state.rate), channels=state.state.channels, gate=self.gating)
         self._kernel.adopt(state.state)
 
     @property

@@ -205,3 +205,32 @@ def test_hot_swap_with_new_params_does_not_ring():
     b.restore(a.state())
     (_, y), = b.process("samples", SampleBlock(index=4000, rate=RATE, data=x[4000:]))
     assert np.max(np.abs(y.data)) < 1e-9
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 700), channels=st.integers(1, 5), order=st.integers(1, 8), seed=st.integers(0, 99))
+def test_direct_kernel_equals_public_sosfilt(n, channels, order, seed):
+    # sosfilt_blocks calls scipy's compiled loop directly (the public function's
+    # checks cost more than the filtering at small blocks): the same numbers.
+    from bioai2d.dsp.bandpass import sosfilt_blocks
+
+    rng = np.random.default_rng(seed)
+    sos = design_bandpass(RATE, 50.0, 600.0, order)
+    x = rng.normal(0, 1.0, (n, channels)) + rng.normal(0, 3.0, channels)
+    zi = rng.normal(0, 1.0, (order, 2, channels))
+    zi_before = zi.copy()
+    y, z = sosfilt_blocks(sos, x, zi)
+    y_ref, z_ref = sig.sosfilt(sos, x, axis=0, zi=zi)
+    assert y.shape == x.shape and z.shape == zi.shape
+    assert np.asarray(y).tobytes() == np.asarray(y_ref).tobytes()
+    assert np.ascontiguousarray(z).tobytes() == np.ascontiguousarray(z_ref).tobytes()
+    assert np.array_equal(zi, zi_before)  # the caller's state is not modified in place
+
+
+def test_without_the_private_kernel_the_public_function_gives_the_same(monkeypatch):
+    import bioai2d.dsp.bandpass as bp
+
+    x = _signal(4000, seed=5, nan_lead=True)
+    fast = _run_split(x, [333] * 13)
+    monkeypatch.setattr(bp, "_KERNEL", False)  # as if scipy had moved it
+    assert _run_split(x, [333] * 13).tobytes() == fast.tobytes()

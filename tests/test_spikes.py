@@ -314,3 +314,143 @@ def test_detector_finds_the_demo_recordings_pulses():
     for seg in rec.segments:
         quiet[int(seg.t_start * rec.rate) : int(seg.t_end * rec.rate) + 200] = False
     assert not quiet[got].any()
+
+
+# ------------------------------------------- a straightforward reference
+
+def _reference_events(x: np.ndarray, cfg: DetectorConfig):
+    """The module docstring's algorithm, written plainly over the whole array
+    (no blocks, no carried state, no laziness, correlations by direct lag
+    sums instead of FFTs): what the streaming, optimised detector must equal."""
+    from scipy.linalg import toeplitz
+
+    from bioai2d.dsp.spikes import FIT_RIDGE, MAD_SAMPLES, MAD_TO_SIGMA, SANE_LIMIT
+
+    x = np.where(np.abs(x) <= SANE_LIMIT, x, 0.0)
+    n, C = x.shape
+    s = x[:, 0].copy()
+    for k in range(1, C):
+        s += x[:, k]
+    a = np.abs(s)
+    W, R, L = cfg.window, cfg.refractory, cfg.fit_length
+
+    def upper_median(v):
+        return np.sort(v, axis=0)[v.shape[0] // 2]
+
+    def mad(v):
+        return MAD_TO_SIGMA * upper_median(np.abs(v - upper_median(v)))
+
+    def correlations(xw, m):
+        cnt = np.array([np.sum(m[: xw.shape[0] - l] * m[l:]) for l in range(L)])
+        xm = xw * m[:, None]
+        num = np.array([np.sum(xm[: xw.shape[0] - l] * xm[l:], axis=0) for l in range(L)])
+        acov = num / np.maximum(cnt, 1.0)[:, None]
+        ok = acov[0] > 0
+        rho = (acov[:, ok] / acov[0][ok]).mean(axis=1)
+        cov = (xm.T @ xm) / max(cnt[0], 1.0)
+        d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+        return rho, np.clip(cov / np.outer(d, d), -1, 1)
+
+    hist, noise_of_window = [], {}
+    above = np.zeros(n, bool)
+    for w in range((n + W - 1) // W):
+        lo, hi = w * W, min(n, (w + 1) * W)
+        h = hist[-cfg.history:]
+        if h:
+            noise_of_window[w] = (float(np.median([e[0] for e in h])), np.median([e[1] for e in h], axis=0),
+                                  np.median([e[2] for e in h], axis=0), np.median([e[3] for e in h], axis=0))
+            above[lo:hi] = a[lo:hi] > max(cfg.threshold * noise_of_window[w][0], cfg.floor)
+        if hi - lo < W:
+            break  # the last, unfinished window is never estimated
+        idx = np.arange(hi)
+        last = np.maximum.accumulate(np.where(above[:hi], idx, -1))[lo:hi]
+        quiet = ~((last >= 0) & (np.arange(lo, hi) - last <= R))
+        full = np.column_stack([x[lo:hi], s[lo:hi]])
+        use = quiet if quiet.sum() >= 0.5 * W else np.ones(W, bool)
+        buf = full[use]
+        sig = mad(buf[:: max(1, buf.shape[0] // MAD_SAMPLES)])
+        rho, corr = correlations(x[lo:hi], use.astype(float))
+        hist.append((float(sig[-1]), sig[:-1], rho, corr))
+
+    out = []
+    ab = np.flatnonzero(above)
+    for run in np.split(ab, np.flatnonzero(np.diff(ab) > R) + 1) if ab.size else []:
+        p = int(run[np.argmax(a[run])])
+        sig_sum, sig_ch, rho, corr = noise_of_window[p // W]
+        sign = 1.0 if s[p] > 0 else -1.0
+        if not all(v * sign > 0 and abs(v) > cfg.min_channel_snr * max(g, 1e-15) for v, g in zip(x[p], sig_ch)):
+            continue
+        w = np.zeros((L, C))
+        j0 = p - cfg.fit_pre
+        w[max(0, -j0): min(L, n - j0)] = x[max(0, j0): min(n, j0 + L)]
+        Lw = min(L, n - j0)
+        w = w[:Lw]
+        sw = w.sum(axis=1)
+        T = toeplitz(rho[:Lw])
+        lam, V = np.linalg.eigh(T)
+        if lam.min() < 1e-9:  # not positive definite (a median of estimates need not be): clip
+            T = (V * np.maximum(lam, 1e-9)) @ V.T
+        M = np.linalg.inv(T + FIT_RIDGE * np.eye(Lw))
+        b = np.trace(M @ T)
+        Cov = corr * np.outer(sig_ch, sig_ch)
+        sp = sw[cfg.fit_pre]
+        num, den = w.T @ M @ sw - b * Cov.sum(axis=1), sw @ M @ sw - b * Cov.sum()
+        if not den > 0.25 * (sw @ M @ sw):
+            num, den = w.T @ M @ sw, sw @ M @ sw
+        fit = sp * num / den
+        pv = sw / sp
+        q = M @ pv
+        fit_noise = np.asarray(sig_ch) * np.sqrt(q @ T @ q) / abs(pv @ q)
+        resid = w - np.outer(pv, fit)
+        misfit = sum(resid[:, k] @ M @ resid[:, k] / sig_ch[k] ** 2 for k in range(C)) / (b * C)
+        out.append((p, tuple(x[p]), a[p] / sig_sum, sig_sum, tuple(sig_ch), fit, fit_noise,
+                    abs(fit.sum()) / np.sqrt(np.mean(fit_noise ** 2)), misfit))
+    return out
+
+
+@pytest.mark.parametrize("block", [1000, 37, 4096])
+def test_events_equal_a_plain_reference_implementation(block):
+    # The shipped classifier model and the locator calibrations were made with
+    # this detector's output: the optimised streaming code must not change it.
+    # Detection (indices, peak values, snr, noise) must be bit-identical; the
+    # matched-filter numbers equal to float round-off (the reference sums lags
+    # directly where the detector uses FFTs).
+    rec = generate(duration=6.0, seed=3)
+    y = _bandpassed(rec)
+    cfg = DetectorConfig.from_ms(rec.rate, floor=2e-5)
+    got = _events(SpikeDetector(cfg, 4), y, itertools.repeat(block, len(y) // block + 1))
+    ref = _reference_events(y, cfg)
+    assert len(ref) > 50
+    assert [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in got] == \
+        [(r[0], r[1], r[2], r[3], r[4]) for r in ref]
+    for e, r in zip(got, ref):
+        np.testing.assert_allclose(e.fit, r[5], rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(e.fit_noise, r[6], rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose([e.pulse_snr, e.misfit], [r[7], r[8]], rtol=1e-8)
+
+
+def _bandpassed(rec):
+    from bioai2d.dsp.bandpass import BandpassFilter
+
+    return BandpassFilter(rec.rate).process(rec.samples)
+
+
+def test_gating_changes_nothing_but_skips_the_quiet_correlations():
+    from bioai2d.dsp.spikes import _WindowCorr
+
+    rec = generate(duration=6.0, seed=4, start=2.5)  # 2.5 s quiet, then touches
+    y = _bandpassed(rec)
+    cfg = DetectorConfig.from_ms(rec.rate, floor=2e-5)
+    gated, ungated = SpikeDetector(cfg, 4, gate=True), SpikeDetector(cfg, 4, gate=False)
+    sizes = list(itertools.repeat(500, 40))
+    quiet = int(2.0 * rec.rate)
+    # while quiet, the gated detector has estimated no window's correlations
+    assert _events(gated, y[:quiet], sizes) == []
+    pending = [e[2] for e in gated.state.history]
+    assert pending and all(isinstance(c, _WindowCorr) and c._value is None for c in pending)
+    g2 = SpikeDetector(cfg, 4, gate=True)
+    ev_g = _events(g2, y, sizes * 3)
+    ev_u = _events(ungated, y, sizes * 3)
+    assert len(ev_g) > 20
+    assert [tuple(vars(e).values()) for e in ev_g] == [tuple(vars(e).values()) for e in ev_u]
+    assert all(c._value is not None for c in (e[2] for e in ungated.state.history))

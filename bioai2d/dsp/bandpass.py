@@ -37,9 +37,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.signal as sig
 
 from ..errors import ConfigError, InputError
+
+# scipy.signal is imported on first use, not with this module: importing it
+# takes ~1 s (scipy 1.17 pulls in scipy.stats through it), which commands that
+# never filter (validate, plugins, ...) should not pay.
 
 #: Samples with |v| above this (volts) are treated like NaN. No ADC front end
 #: produces them; letting 1e300 into the filter would overflow to inf/NaN.
@@ -70,7 +73,49 @@ def design_bandpass(rate: float, low: float = 50.0, high: float = 600.0, order: 
             f"bandpass: high ({high:g} Hz) must be below the Nyquist frequency "
             f"(rate/2 = {rate / 2:g} Hz)"
         )
-    return sig.butter(int(order), [low, high], btype="bandpass", fs=rate, output="sos")
+    from scipy.signal import butter
+
+    return butter(int(order), [low, high], btype="bandpass", fs=rate, output="sos")
+
+
+_KERNEL = None
+
+
+def _kernel():
+    """scipy's compiled sosfilt loop, or None if this scipy does not have it."""
+    global _KERNEL
+    if _KERNEL is None:
+        try:
+            from scipy.signal._sosfilt import _sosfilt
+
+            _KERNEL = _sosfilt
+        except ImportError:  # a scipy that moved it: the public function then
+            _KERNEL = False
+    return _KERNEL or None
+
+
+def sosfilt_blocks(sos: np.ndarray, x: np.ndarray, zi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``scipy.signal.sosfilt(sos, x, axis=0, zi=zi)`` for float64 ``x`` of shape
+    ``(n, channels)`` and ``zi`` of ``(sections, 2, channels)``: the same numbers.
+
+    The public function spends most of a small block's time on argument
+    checks and axis juggling (~4x the filtering itself at 1000 x 4 samples);
+    this calls the compiled loop it ends in directly, with the one layout that
+    loop takes (channels x samples, C-contiguous, filtered in place). Falls
+    back to the public function if the private loop is not there.
+    """
+    k = _kernel()
+    if k is None:
+        from scipy.signal import sosfilt
+
+        return sosfilt(sos, x, axis=0, zi=zi)
+    y = np.array(x.T, dtype=np.float64, order="C")  # (channels, n), a copy filtered in place
+    # (channels, sections, 2), always a copy: the loop writes it in place, and a
+    # view that happens to be contiguous (one channel) would be the caller's state
+    # (transpose, not moveaxis: the same view without moveaxis's Python overhead)
+    z = np.array(zi.transpose(2, 0, 1), dtype=np.float64, order="C")
+    k(sos, y, z)
+    return y.T, z.transpose(1, 2, 0)
 
 
 @dataclass
@@ -111,7 +156,9 @@ class BandpassFilter:
 
     def __post_init__(self) -> None:
         self.sos = design_bandpass(self.rate, self.low, self.high, self.order)
-        self._zi_unit = sig.sosfilt_zi(self.sos)  # (n_sections, 2): steady state for x = 1
+        from scipy.signal import sosfilt_zi
+
+        self._zi_unit = sosfilt_zi(self.sos)  # (n_sections, 2): steady state for x = 1
 
     @property
     def channels(self) -> int | None:
@@ -158,15 +205,18 @@ class BandpassFilter:
         n = x.shape[0]
         if n == 0:
             return np.zeros((0, x.shape[1]))
-        good = np.abs(x) <= SANE_LIMIT  # False for NaN too (and for +-inf)
-        all_good = bool(good.all())
-        if not all_good or not st.started.all():
+        started = st.started.all()
+        # one reduction for the common case (NaN makes the max NaN: not <= the limit)
+        if not (started and np.abs(x).max() <= SANE_LIMIT):
+            good = np.abs(x) <= SANE_LIMIT  # False for NaN too (and for +-inf)
             x, good = self._repair(x, good, st)
-        if st.started.all():
-            y, st.zi = sig.sosfilt(self.sos, x, axis=0, zi=st.zi)
-        else:
-            y = self._filter_starting(x, good, st)
-        st.last = x[-1].copy() if st.started.all() else np.where(st.started, x[-1], st.last)
+            if not started:
+                y = self._filter_starting(x, good, st)
+                started = st.started.all()
+                st.last = x[-1].copy() if started else np.where(st.started, x[-1], st.last)
+                return y
+        y, st.zi = sosfilt_blocks(self.sos, x, st.zi)
+        st.last = x[-1].copy()
         return y
 
     def _repair(self, x: np.ndarray, good: np.ndarray, st: BandpassState) -> tuple[np.ndarray, np.ndarray]:
@@ -195,13 +245,13 @@ class BandpassFilter:
         y = np.zeros((n, c))
         for k in range(c):
             if st.started[k]:
-                y[:, k], st.zi[:, :, k] = sig.sosfilt(self.sos, x[:, k], zi=st.zi[:, :, k])
+                y[:, k : k + 1], st.zi[:, :, k : k + 1] = sosfilt_blocks(self.sos, x[:, k : k + 1], st.zi[:, :, k : k + 1])
                 continue
             first = np.flatnonzero(good[:, k])
             if first.size == 0:
                 continue  # still nothing good: output 0, keep waiting
             f = int(first[0])
             zi = self._zi_unit * x[f, k]
-            y[f:, k], st.zi[:, :, k] = sig.sosfilt(self.sos, x[f:, k], zi=zi)
+            y[f:, k : k + 1], st.zi[:, :, k : k + 1] = sosfilt_blocks(self.sos, x[f:, k : k + 1], zi[:, :, None])
             st.started[k] = True
         return y

@@ -63,7 +63,11 @@ time. So:
   the events are identical - same indices, same float values - for any split.
 
 The hot path is vectorised per block; Python loops run only over noise windows
-touched by the block and over detected pulses.
+touched by the block and over detected pulses. Activity gating (``gate``, on
+by default): a window's noise correlations, which only the matched filter
+uses, are estimated when a pulse first needs them, not at every window's end,
+so a quiet stream costs one MAD per window (the estimate is the same function
+of the same samples either way, so the events are identical).
 
 Non-finite samples (and |v| > :data:`SANE_LIMIT`) are treated as 0 and counted,
 so nothing non-finite ever reaches an event.
@@ -192,19 +196,92 @@ class DetectorConfig:
         )
 
 
+class _WindowCorr:
+    """A finished window's noise correlations, estimated only when a pulse needs them.
+
+    The autocorrelation and channel correlation feed the matched filter
+    alone, so while the pad is quiet (no pulse closes) they are never
+    computed: a quiet window costs its MAD and one copy of its samples. The
+    estimate, when it is made, is the same function of the same samples as
+    when it was made eagerly at the window's end, so the events do not change.
+    """
+
+    __slots__ = ("_x", "_quiet", "_length", "_value")
+
+    def __init__(self, x: np.ndarray, quiet: np.ndarray | None, length: int):
+        self._x, self._quiet, self._length = x, quiet, length
+        self._value: tuple[np.ndarray | None, np.ndarray | None] | None = None
+
+    def get(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if self._value is None:
+            self._value = _correlations(self._x, self._quiet, self._length)
+            self._x = self._quiet = None  # the samples are no longer needed
+        return self._value
+
+    def __deepcopy__(self, memo: dict) -> "_WindowCorr":
+        other = _WindowCorr.__new__(_WindowCorr)
+        other._x, other._quiet, other._length = self._x, self._quiet, self._length  # never mutated
+        other._value = self._value
+        return other
+
+
+def _correlations(x: np.ndarray, quiet: np.ndarray | None, L: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The window's noise autocorrelation (lags 0..L-1, normalised, averaged
+    over the channels) and channel correlation, on its quiet samples only: the
+    masked estimator sum(m_t m_t+l x_t x_t+l) / sum(m_t m_t+l) keeps lags exact
+    across the holes the pulses leave."""
+    n = x.shape[0]
+    if n < 2 * L:
+        return None, None
+    m = np.ones(n) if quiet is None else quiet.astype(np.float64)
+    xm = x * m[:, None]
+    nfft = 1 << int(math.ceil(math.log2(2 * n)))
+    cxx = np.fft.irfft(np.abs(np.fft.rfft(xm, nfft, axis=0)) ** 2, nfft, axis=0)[:L]
+    cmm = np.fft.irfft(np.abs(np.fft.rfft(m, nfft)) ** 2, nfft)[:L]
+    cmm = np.maximum(np.rint(cmm), 1.0)  # pair counts (FFT round-off removed)
+    acov = cxx / cmm[:, None]
+    var = acov[0]
+    ok = var > 0
+    if not ok.any():
+        return None, None
+    rho = (acov[:, ok] / var[ok]).mean(axis=1)
+    cov = (xm.T @ xm) / cmm[0]
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = np.clip(cov / np.outer(d, d), -1.0, 1.0)
+    return rho, corr
+
+
 class NoiseModel:
     """The noise in effect for a stretch of samples: sigmas, and for the matched
     filter its temporal correlation ``rho`` (lags 0..L-1, common to the channels:
     they share the bandpass) and the channels' correlation ``corr`` (mains hum is
-    nearly common-mode). The fit's matrices are derived once, on first use."""
+    nearly common-mode). ``rho`` and ``corr`` may be given as a callable that
+    makes them (the medians over the window history), called on first use, so
+    that a quiet stream never pays for them. The fit's matrices are derived
+    once, on first use, too."""
 
-    def __init__(self, sigma_sum: float, sigma_ch: tuple[float, ...], rho: np.ndarray | None,
-                 corr: np.ndarray | None):
+    def __init__(self, sigma_sum: float, sigma_ch: tuple[float, ...], rho: np.ndarray | None = None,
+                 corr: np.ndarray | None = None, lazy=None):
         self.sigma_sum = sigma_sum
         self.sigma_ch = sigma_ch
-        self.rho = rho
-        self.corr = corr
+        self._rho, self._corr, self._lazy = rho, corr, lazy
         self._mats: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+        self._cov: tuple[np.ndarray, np.ndarray, float] | None = None
+
+    def _resolve(self) -> None:
+        if self._lazy is not None:
+            self._rho, self._corr = self._lazy()
+            self._lazy = None
+
+    @property
+    def rho(self) -> np.ndarray | None:
+        self._resolve()
+        return self._rho
+
+    @property
+    def corr(self) -> np.ndarray | None:
+        self._resolve()
+        return self._corr
 
     def matrices(self, length: int) -> tuple[np.ndarray, np.ndarray, float]:
         """(M, T, b) for a window of ``length``: T the correlation (Toeplitz of rho,
@@ -234,9 +311,16 @@ class NoiseModel:
         return got
 
     def channel_cov(self) -> np.ndarray:
-        s = np.asarray(self.sigma_ch, dtype=np.float64)
-        corr = self.corr if self.corr is not None and self.corr.shape == (s.size, s.size) else np.eye(s.size)
-        return corr * np.outer(s, s)
+        return self._channel_cov()[0]
+
+    def _channel_cov(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(C, its row sums, its total): the same for every pulse under this noise."""
+        if self._cov is None:
+            s = np.asarray(self.sigma_ch, dtype=np.float64)
+            corr = self.corr if self.corr is not None and self.corr.shape == (s.size, s.size) else np.eye(s.size)
+            C = corr * np.outer(s, s)
+            self._cov = (C, C.sum(axis=1), float(C.sum()))
+        return self._cov
 
 
 @dataclass
@@ -277,8 +361,10 @@ class DetectorState:
 
 def _snr(amps: np.ndarray, sigma: np.ndarray) -> float:
     """The issue's pulse SNR: |sum of the amplitudes| / per-channel noise (RMS over channels)."""
-    rms = max(math.sqrt(float(np.mean(sigma * sigma))), _TINY_SIGMA)
-    return min(abs(float(np.sum(amps))) / rms, 1e300)
+    # np.add.reduce is what np.mean and np.sum do, without their Python wrappers
+    # (this runs twice per pulse): the same floats
+    rms = max(math.sqrt(float(np.add.reduce(sigma * sigma)) / sigma.size), _TINY_SIGMA)
+    return min(abs(float(np.add.reduce(amps))) / rms, 1e300)
 
 
 def _mad_sigma(a: np.ndarray) -> np.ndarray:
@@ -288,13 +374,47 @@ def _mad_sigma(a: np.ndarray) -> np.ndarray:
     return MAD_TO_SIGMA * np.partition(np.abs(a - med), k, axis=0)[k]
 
 
+def _median(v: list[float]) -> float:
+    """np.median of a short list, bit for bit (the middle value, or the mean of the two middle ones)."""
+    v = sorted(v)
+    n = len(v)
+    if n % 2:
+        return float(v[n // 2])
+    return float((v[n // 2 - 1] + v[n // 2]) / 2.0)
+
+
+def _history_correlations(entries: list, L: int, channels: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Medians over the windows of their noise correlations (see :class:`_WindowCorr`)."""
+    rhos, corrs = [], []
+    for e in entries:
+        if len(e) == 3 and isinstance(e[2], _WindowCorr):
+            rho, corr = e[2].get()
+        elif len(e) > 3:  # an eagerly estimated entry (a predecessor's state)
+            rho, corr = e[2], e[3]
+        else:
+            continue
+        # windows from a predecessor with another fit window carry no usable rho
+        if rho is not None and rho.size == L:
+            rhos.append(rho)
+        if corr is not None and corr.shape == (channels, channels):
+            corrs.append(corr)
+    return (np.median(np.array(rhos), axis=0) if rhos else None,
+            np.median(np.array(corrs), axis=0) if corrs else None)
+
+
 class SpikeDetector:
     """Stateful detector: ``step(index, block)`` then, at end of stream, ``flush()``."""
 
-    def __init__(self, config: DetectorConfig, channels: int = 4, state: DetectorState | None = None):
+    def __init__(self, config: DetectorConfig, channels: int = 4, state: DetectorState | None = None,
+                 gate: bool = True):
         if channels < 1:
             raise ConfigError(f"spike detector: need at least one channel, got {channels}")
         self.config = config
+        #: Activity gating: a window's noise correlations (the matched filter's
+        #: only input beyond the sigmas) are estimated only if a pulse needs
+        #: them. False estimates them at every window's end, as a reference for
+        #: what gating saves; the events are the same either way.
+        self.gate = gate
         self.state = state if state is not None else DetectorState(channels=channels)
         self._noise_cache: NoiseModel | None = None  # derived from history
         self._fix_history()
@@ -331,17 +451,14 @@ class SpikeDetector:
             h = self.state.history
             if not h:
                 return None
-            sums = np.array([e[0] for e in h])
-            chans = np.array([e[1] for e in h])
-            L = self.config.fit_length
-            # windows from a predecessor with another fit window carry no usable rho
-            rhos = [e[2] for e in h if len(e) > 2 and e[2] is not None and e[2].size == L]
-            corrs = [e[3] for e in h if len(e) > 3 and e[3] is not None and e[3].shape == (self.state.channels,) * 2]
-            self._noise_cache = NoiseModel(
-                float(np.median(sums)), tuple(np.median(chans, axis=0).tolist()),
-                np.median(np.array(rhos), axis=0) if rhos else None,
-                np.median(np.array(corrs), axis=0) if corrs else None,
-            )
+            # medians of a handful of values in plain Python: np.median's
+            # overhead was a noticeable part of a quiet stream's cost. The
+            # middle value (or the mean of the two middle ones) is the same float.
+            sums = _median([e[0] for e in h])
+            chans = tuple(_median([float(e[1][k]) for e in h]) for k in range(len(h[0][1])))
+            entries = list(h)
+            L, C = self.config.fit_length, self.state.channels
+            self._noise_cache = NoiseModel(sums, chans, lazy=lambda: _history_correlations(entries, L, C))
         return self._noise_cache
 
     def _finish_window(self) -> None:
@@ -353,36 +470,13 @@ class SpikeDetector:
             buf = full[quiet] if use_quiet else full
             stride = max(1, buf.shape[0] // MAD_SAMPLES)
             s = _mad_sigma(buf[::stride, :-1])
-            rho, corr = self._correlations(full[:, : st.channels], quiet if use_quiet else None)
-            st.history.append((float(s[-1]), s[:-1].copy(), rho, corr))
+            # the correlations wait until a pulse needs them (_WindowCorr)
+            corr = _WindowCorr(full[:, : st.channels].copy(), quiet if use_quiet else None, self.config.fit_length)
+            if not self.gate:
+                corr.get()
+            st.history.append((float(s[-1]), s[:-1].copy(), corr))
             self._noise_cache = None
         st.win_id, st.win_fill = None, 0
-
-    def _correlations(self, x: np.ndarray, quiet: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The window's noise autocorrelation (lags 0..fit_length-1, normalised, averaged
-        over the channels) and channel correlation, on its quiet samples only: the
-        masked estimator sum(m_t m_t+l x_t x_t+l) / sum(m_t m_t+l) keeps lags exact
-        across the holes the pulses leave."""
-        L = self.config.fit_length
-        n = x.shape[0]
-        if n < 2 * L:
-            return None, None
-        m = np.ones(n) if quiet is None else quiet.astype(np.float64)
-        xm = x * m[:, None]
-        nfft = 1 << int(math.ceil(math.log2(2 * n)))
-        cxx = np.fft.irfft(np.abs(np.fft.rfft(xm, nfft, axis=0)) ** 2, nfft, axis=0)[:L]
-        cmm = np.fft.irfft(np.abs(np.fft.rfft(m, nfft)) ** 2, nfft)[:L]
-        cmm = np.maximum(np.rint(cmm), 1.0)  # pair counts (FFT round-off removed)
-        acov = cxx / cmm[:, None]
-        var = acov[0]
-        ok = var > 0
-        if not ok.any():
-            return None, None
-        rho = (acov[:, ok] / var[ok]).mean(axis=1)
-        cov = (xm.T @ xm) / cmm[0]
-        d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-        corr = np.clip(cov / np.outer(d, d), -1.0, 1.0)
-        return rho, corr
 
     # -------------------------------------------------------------- main
     def step(self, index: int, block: np.ndarray) -> list[SpikeEvent]:
@@ -402,8 +496,9 @@ class SpikeDetector:
         n = x.shape[0]
         if n == 0:
             return []
-        good = np.abs(x) <= SANE_LIMIT  # False for NaN too (and for +-inf)
-        if not good.all():
+        # one reduction for the common case (NaN makes the max NaN: not <= the limit)
+        if not np.abs(x).max() <= SANE_LIMIT:
+            good = np.abs(x) <= SANE_LIMIT  # False for NaN too (and for +-inf)
             st.non_finite += int((~good).sum())
             x = np.where(good, x, 0.0)
         # explicit left-to-right sum: the same float result for a row whatever
@@ -420,6 +515,7 @@ class SpikeDetector:
         # are finished before any sample of w is looked at.
         a = np.abs(s)
         above_mask = np.empty(n, dtype=bool)
+        any_above = False
         seg_noise: list[tuple[int, int, float, tuple[float, ...] | None]] = []
         W = cfg.window
         pos = 0
@@ -448,7 +544,8 @@ class SpikeDetector:
             buf[:, st.channels] = s[pos:end]
             # backward-looking pulse mask: at or within `refractory` after an above sample
             ab = above_mask[pos:end]
-            if ab.any():
+            if noise is not None and ab.any():
+                any_above = True
                 seg_idx = np.arange(index + pos, index + end)
                 last = np.where(ab, seg_idx, -1)
                 np.maximum.accumulate(last, out=last)
@@ -469,9 +566,8 @@ class SpikeDetector:
             pos = end
 
         out: list[SpikeEvent] = []
-        above = np.flatnonzero(above_mask)
-        if above.size:
-            self._pulses(index, x, s, a, above, seg_noise, out)
+        if any_above:  # (a quiet block skips the pulse search altogether)
+            self._pulses(index, x, s, a, np.flatnonzero(above_mask), seg_noise, out)
         # a pulse whose refractory time has passed inside this block is done
         if st.open is not None and st.open.last_above + cfg.refractory <= index + n - 1:
             self._close(out)
@@ -547,6 +643,11 @@ class SpikeDetector:
         op.sigma_sum = seg[2]
         op.sigma_ch = seg[3]
         op.noise = seg[4]
+        if op.noise is not None:
+            # the fit's matrices (and, gated, the noise correlations they come
+            # from) now, while the pulse is open, not in the block that closes
+            # it: that block's latency is then the fit's alone
+            op.noise.matrices(self.config.fit_length)
         # (re)capture the fit window around the new peak: its start from the
         # ring (samples before this block) and this block, the rest as it comes
         cfg, st = self.config, self.state
@@ -612,11 +713,11 @@ class SpikeDetector:
             M, T, b = op.noise.matrices(L)
         else:  # rare: a truncated window, its own (uncached) matrices
             M, T, b = NoiseModel(op.noise.sigma_sum, op.noise.sigma_ch, op.noise.rho, op.noise.corr).matrices(L)
-        C = op.noise.channel_cov()
+        _, C_rows, C_total = op.noise._channel_cov()
         sM = M @ s
         den_raw = float(s @ sM)
-        num = w.T @ sM - b * C.sum(axis=1)
-        den = den_raw - b * float(C.sum())
+        num = w.T @ sM - b * C_rows
+        den = den_raw - b * C_total
         # at very low SNR the noise correction could swamp the template: keep it uncorrected
         if not den > 0.25 * den_raw:
             num, den = w.T @ sM, den_raw
@@ -633,7 +734,7 @@ class SpikeDetector:
         # and the residual is noise: r' M r ~ sigma_k^2 tr(M T) per channel. Two
         # pulses from different places (two fingers within a few ms) have
         # different splits, and their residual stands out.
-        resid = w - np.outer(p, fit)
+        resid = w - p[:, None] * fit[None, :]  # np.outer(p, fit), without its wrapper
         rM = M @ resid
         misfit = float(np.sum(np.einsum("tk,tk->k", resid, rM) / (ch_sigma * ch_sigma))) / (b * w.shape[1])
         if not (np.all(np.isfinite(fit)) and np.all(np.isfinite(fit_noise)) and math.isfinite(misfit)):

@@ -104,6 +104,8 @@ class Runtime:
             profile=config.profile,  # None: the packaged default
         )
         stage = spec.cls(spec.params, ctx)
+        if hasattr(stage, "gating"):  # a stage that can skip quiet-signal work (RuntimeOptions.gate)
+            stage.gating = bool(config.runtime.gate)
         stage.prepare()
         return stage
 
@@ -130,6 +132,13 @@ class Runtime:
             dst.in_edges.append(edge)
             self.nodes[es.src].out[es.src_port].append(edge)
             self.edges.append(edge)
+        # Within a port, edges into sinks first: the consumer woken first runs
+        # first, so a client gets an event before a transform that also takes
+        # it (e.g. the tracker, ~0.5 ms per touch) delays it. Each edge is
+        # independent, so the order changes latency only, never the results.
+        for node in self.nodes.values():
+            for edges in node.out.values():
+                edges.sort(key=lambda e: self.nodes[e.dst].kind != "sink")
 
     # ----------------------------------------------------------------- status
 
@@ -278,7 +287,9 @@ class Runtime:
                 out = await asyncio.to_thread(lambda: list(fn(*args)))
             else:
                 out = fn(*args)
-                if inspect.isawaitable(out):
+                # a transform returns a list or tuple (the common case, checked
+                # first: inspect.isawaitable costs more than the call it guards)
+                if out.__class__ is not list and out.__class__ is not tuple and inspect.isawaitable(out):
                     out = await out
                 out = list(out) if out else []
         except Exception as exc:

@@ -1,0 +1,75 @@
+"""``bioai2d bench``: the helpers compute what they say, and the sub-benchmarks run end to end.
+
+Nothing here asserts a speed (figures come from running the command); these
+check that the tables and PNGs are produced and that what is counted is right.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from bioai2d import bench
+from bioai2d.bench.common import bar_png, table
+from bioai2d.bench.pareto import match, pareto_marks
+from bioai2d.png import read_png
+
+
+def test_pareto_marks_the_undominated_rows():
+    cost = [1.0, 2.0, 3.0, 2.0, 5.0, float("nan")]
+    err = [0.5, 0.2, 0.3, 0.2, 0.1, 0.0]
+    # row 2 is beaten by row 1 on both; rows 1 and 3 tie (neither dominates the other)
+    assert pareto_marks(cost, err) == ["*", "*", "", "*", "*", ""]
+
+
+def test_match_counts_one_to_one_within_tolerance():
+    truth = np.array([100, 200, 300, 400])
+    got = np.array([98, 103, 205, 390, 800])  # 103 is a second hit near 100: a false positive
+    f1, p, r = match(truth, got, tol=5)
+    assert (p, r) == (2 / 5, 2 / 4) and abs(f1 - 2 * p * r / (p + r)) < 1e-12
+
+
+def test_targets_table_says_met_or_missed():
+    out = bench.check_targets({"touchpad x real time (process, touched)": 250.0,
+                               "peak RSS (largest live run)": 180.0})
+    lines = out.splitlines()
+    assert any("touchpad" in ln and "MISSED" in ln and "0.5" in ln for ln in lines)
+    assert any("RSS" in ln and "met" in ln for ln in lines)
+
+
+def test_table_and_bar_png(tmp_path):
+    t = table("title", ["a", "b"], [["x", 1.23456], ["yy", float("nan")]])
+    assert t.splitlines()[0] == "title" and "1.235" in t and "-" in t.splitlines()[-1]
+    img = read_png(bar_png(tmp_path / "b.png", "bars", ["one", "two"], [1.0, 3.0], "x", target=2.0))
+    assert img.ndim == 3 and img.shape[2] == 3 and img.shape[0] > 30
+    assert (np.all(img == (220, 30, 30), axis=2)).any()  # the target line is drawn
+
+
+def test_bench_scenes_runs_and_writes_its_figure(tmp_path, capsys):
+    png = tmp_path / "scenes.png"
+    assert bench.main(["scenes", "--scenes", "touchpad", "--duration", "3", "--repeats", "1",
+                       "--no-command", "--png", str(png)]) == 0
+    out = capsys.readouterr().out
+    for what in ("touched", "idle", "gate off", "prune+gate off", "floor", "per-stage"):
+        assert what in out
+    assert read_png(png).shape[2] == 3
+
+
+def test_bench_latency_delivers_every_touch_to_a_real_client(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    from bioai2d.bench.live import bench_latency
+
+    res = bench_latency("touchpad", (10.0,), seconds=3.0, png=str(tmp_path / "lat.png"))
+    r = res[10.0]
+    assert r["expected"] > 10
+    assert r["events"] == r["expected"]  # each touch the stages emit reached the websocket client
+    assert r["p50_ms"] > 0 and r["p99_ms"] >= r["p50_ms"]
+    assert os.path.exists(tmp_path / "lat.png")
+
+
+def test_proc_readers_on_this_process():
+    from bioai2d.bench.live import _proc_cpu, _proc_hwm
+
+    assert _proc_cpu(os.getpid()) > 0
+    assert 10 < _proc_hwm(os.getpid()) < 10_000
