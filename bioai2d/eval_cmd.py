@@ -5,13 +5,19 @@
                  [--recording REC [--labels L.csv]]...                              # or your recordings
 
 For each model (default: the packaged one; a directory means every ``*.onnx``
-in it): gesture, emotion and joint accuracy per window, per episode (the
-stage's final verdict) and per trial (a whole labelled gesture), the median
-run time per window of the features and of the inference on ``--threads``
-(default 1) onnxruntime threads, and the file size; then the accuracy/run-time
-trade-off, sorted by run time. ``--png DIR`` writes each model's confusion
-matrices: the 24 joint labels (Supp. Fig. 28), the 8 gestures and the 3
-emotions (Supp. Fig. 27c, d), at the episode level.
+in it): Supp. Table 4's columns (gesture, emotion, joint accuracy) at the
+headline level (the stage's verdict on each episode with the context of the
+same ongoing gesture), then at every level (window, episode, in context per
+window and per episode, 2 s and 5 s stretches of a trial, the whole trial:
+bioai2d.classify.evaluate), the median run time per window of the features
+and of the inference on ``--threads`` (default 1) onnxruntime threads, and the
+file size; then the accuracy/run-time trade-off, sorted by run time, and the
+accuracy against the context length. ``--png DIR`` writes each model's
+confusion matrices: the 24 joint labels (Supp. Fig. 28), the 8 gestures and
+the 3 emotions (Supp. Fig. 27c, d), at the headline level.
+
+:func:`evaluate_paths` does the work and returns the reports;
+``bioai2d.classify.evaluate.rows(reports)`` turns them into plain data.
 
 Needs no torch: the models run in onnxruntime, as in the daemon. The
 held-out people must not be among the model's training people: with the
@@ -65,35 +71,31 @@ def _model_paths(args) -> list[Path]:
     return out
 
 
-def run(args: argparse.Namespace) -> int:
-
+def evaluate_paths(paths: list[Path], threads: int = 1, test_participants: int = 10, test_population: int = 2,
+                   duration: float = 10.0, cache: str | Path | None = ".bioai2d-cache", workers: int = 1,
+                   recordings: list[tuple[Path, Path | None]] | None = None, log=lambda s: None):
+    """Evaluate model files on held-out people (simulated, or ``recordings``: (recording, labels) pairs):
+    a list of :class:`bioai2d.classify.evaluate.Report`, one per model, in the order given."""
     from .classify import dataset
-    from .classify.evaluate import evaluate, marginal_confusions, table
-    from .classify.labels import EMOTIONS, GESTURES, JOINT
+    from .classify.evaluate import evaluate
     from .classify.model import load_model
-    from .classify.png import confusion_png
 
-    def log(s: str) -> None:
-        print(s, file=sys.stderr, flush=True)
-
-    if args.threads < 1:
+    if threads < 1:
         raise UserError("--threads: need at least 1")
-    models = [load_model(p, threads=args.threads) for p in _model_paths(args)]
+    models = [load_model(p, threads=threads) for p in paths]
     data: dict = {}
 
     def windows_for(m):
         key = (json.dumps(m.episodes.to_dict(), sort_keys=True), m.rate)
         if key not in data:
-            if args.recording:
-                labels = [Path(x) for x in args.labels] + [None] * (len(args.recording) - len(args.labels))
-                data[key] = dataset.from_recordings(zip(map(Path, args.recording), labels), m.episodes)
+            if recordings:
+                data[key] = dataset.from_recordings(recordings, m.episodes)
             else:
                 train_pop = m.meta.get("training", {}).get("population")
-                if train_pop is not None and int(train_pop) == args.test_population:
-                    raise UserError(f"--test-population {args.test_population} is the population {m.path.name} was trained on")
-                spec = dataset.SimSpec(args.test_population, args.test_participants, args.duration)
-                data[key] = dataset.simulated(spec, m.episodes, Path(args.cache) if args.cache else None,
-                                              args.workers, log)
+                if train_pop is not None and int(train_pop) == test_population:
+                    raise UserError(f"--test-population {test_population} is the population {m.path.name} was trained on")
+                spec = dataset.SimSpec(test_population, test_participants, duration)
+                data[key] = dataset.simulated(spec, m.episodes, Path(cache) if cache else None, workers, log)
         return data[key]
 
     reports = []
@@ -102,27 +104,60 @@ def run(args: argparse.Namespace) -> int:
         if len(ws) and ws.rate != m.rate:
             raise UserError(f"{m.path.name}: trained at {m.rate:g} Hz, the recordings are at {ws.rate:g} Hz")
         log(f"evaluating {m.path.name} on {len(ws)} windows of {len(ws.participants)} held-out participants")
-        r = evaluate(m, ws)
-        reports.append(r)
+        reports.append(evaluate(m, ws))
+    return reports
+
+
+def run(args: argparse.Namespace) -> int:
+    from .classify.evaluate import (
+        HEADLINE,
+        marginal_confusions,
+        per_gesture_table,
+        rows,
+        seed_table,
+        sweep_table,
+        table,
+        tradeoff,
+    )
+    from .classify.labels import EMOTIONS, GESTURES, JOINT
+    from .classify.png import confusion_png
+
+    def log(s: str) -> None:
+        print(s, file=sys.stderr, flush=True)
+
+    recordings = None
+    if args.recording:
+        if len(args.labels) > len(args.recording):
+            raise UserError("more --labels than --recording")
+        labels = [Path(x) for x in args.labels] + [None] * (len(args.recording) - len(args.labels))
+        recordings = list(zip(map(Path, args.recording), labels))
+    reports = evaluate_paths(_model_paths(args), args.threads, args.test_participants, args.test_population,
+                             args.duration, args.cache, args.workers, recordings, log)
+    for r in reports:
         if args.png:
             d = Path(args.png)
             d.mkdir(parents=True, exist_ok=True)
             cg, ce = marginal_confusions(r.confusion)
-            sub = "episodes, rows true, columns predicted, % of row"
+            sub = f"{HEADLINE} level, rows true, columns predicted, % of row"
             confusion_png(d / f"{r.name}_joint.png", r.confusion, list(JOINT), f"{r.name}: 24 labels ({sub})")
             confusion_png(d / f"{r.name}_gesture.png", cg, list(GESTURES), f"{r.name}: gestures")
             confusion_png(d / f"{r.name}_emotion.png", ce, list(EMOTIONS), f"{r.name}: emotions")
+    n = reports[0].extra.get("participants") if reports else 0
+    th = f"{args.threads} thread{'s' if args.threads > 1 else ''}"
+    if not args.markdown:
+        print(f"Supp. Table 4 analogue ({n} held-out participant{'' if n == 1 else 's'}; {HEADLINE}: each episode's verdict with the "
+              f"context of the same ongoing gesture):\n")
+        print(seed_table(reports))
+        print("\nevery level (gesture / emotion / joint, %):\n")
     print(table(reports))
-    if not args.markdown and len(reports) > 1:
-        print("\naccuracy against run time (episode joint accuracy; features + inference per window, "
-              f"{args.threads} thread{'s' if args.threads > 1 else ''}):")
-        for r in sorted(reports, key=lambda r: r.feat_ms + r.infer_ms):
-            print(f"  {r.feat_ms + r.infer_ms:7.3f} ms  joint error {100 * (1 - r.episode.joint):6.2f} %  "
-                  f"(window {100 * (1 - r.window.joint):6.2f} %)  {r.name}")
+    if not args.markdown:
+        print(f"\naccuracy against run time (features + inference per window, {th}):")
+        print(tradeoff(reports))
+        print("\nper-episode accuracy in context against the context length (gesture / emotion / joint, %):\n")
+        print(sweep_table(reports))
+        print(f"\nemotion accuracy per gesture, {HEADLINE} level (%, episodes):\n")
+        print(per_gesture_table(reports))
     if args.json:
-        out = [{"name": r.name, "model": r.model, "features": r.features, "feature_ms": r.feat_ms,
-                "inference_ms": r.infer_ms, "size_kb": r.size_kb,
-                **{lvl: vars(getattr(r, lvl)) for lvl in ("window", "episode", "trial")},
-                "confusion_joint": r.confusion.tolist()} for r in reports]
+        out = [dict(row, confusion_joint=r.confusion.tolist()) for row, r in zip(rows(reports), reports)]
         Path(args.json).write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
     return 0

@@ -238,7 +238,9 @@ class Classified(Message):
     its first sample. ``probs`` pairs every label with its probability (they
     sum to 1); ``label`` is the most probable. ``joint`` is the most probable
     of the gesture x emotion labels (e.g. ``"stroke/positive"``) and
-    ``joint_prob`` its probability.
+    ``joint_prob`` its probability. ``windows``: how many 1 s windows of evidence the
+    verdict combines (the episode's and those of the earlier episodes of the same ongoing
+    gesture; 0 = not stated).
     """
 
     topic: ClassVar[str] = "classified"
@@ -247,6 +249,7 @@ class Classified(Message):
     start: int = 0
     joint: str = ""
     joint_prob: float = 0.0
+    windows: int = 0
 
     def payload(self) -> dict[str, Any]:
         return {
@@ -255,6 +258,7 @@ class Classified(Message):
             "t_start": self.start / self.rate,
             "joint": self.joint,
             "joint_prob": _finite(self.joint_prob),
+            "windows": self.windows,
         }
 
 

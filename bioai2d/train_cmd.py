@@ -43,6 +43,8 @@ SUITE: dict[str, tuple[str, dict]] = {
     "resnet_cwt_freq_force_s64": ("resnet", {"variant": "cwt_freq_force", "scales": 64}),
     "resnet_cwt_freq_force_c32": ("resnet", {"variant": "cwt_freq_force", "cols": 32}),
     "resnet_cwt_freq_force_c128": ("resnet", {"variant": "cwt_freq_force", "cols": 128}),
+    # the timing strips (pause before the episode, time into it): not in the seed
+    "resnet_cwt_freq_force_timing": ("resnet", {"variant": "cwt_freq_force", "timing": True}),
 }
 
 
@@ -72,6 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="image input (Supp. Fig. 23a)")
     p.add_argument("--scales", type=int, default=32, help="CWT scales (image rows)")
     p.add_argument("--cols", type=int, default=64, help="image columns per window")
+    p.add_argument("--timing", action="store_true",
+                   help="add the timing strips to the image (the pause before the episode, the time into it)")
     p.add_argument("--epochs", type=int, default=14)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-3)
@@ -123,7 +127,8 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log) -> dict:
 
     n = train.signal.shape[1]
     shape = fc.input_shape(n)
-    log(f"{out.name}: {arch} on {fc.kind} {fc.variant if fc.kind == 'image' else ''} {shape}, "
+    log(f"{out.name}: {arch} on {fc.kind} {fc.variant if fc.kind == 'image' else ''}"
+        f"{'+timing' if fc.timing else ''} {shape}, "
         f"{len(train)} training windows ({len(train.participants)} people), {len(test)} held out "
         f"({len(test.participants)} people)")
     Xtr, _ = featurize(train, fc, config.window_s)
@@ -184,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
             train_one(arch, fc, train, test, config, args, out_dir / f"{name}.onnx", log)
         return 0
     kind = "image" if args.model == "resnet" else "waveform"
-    fc = FeatureConfig(kind=kind, variant=args.variant, scales=args.scales, cols=args.cols)
+    fc = FeatureConfig(kind=kind, variant=args.variant, scales=args.scales, cols=args.cols,
+                       timing=args.timing and kind == "image")
     train_one(args.model, fc, train, test, config, args, Path(args.out), log)
     return 0

@@ -14,13 +14,16 @@ A thin adapter over the kernels of :mod:`bioai2d.classify`:
   model's input (a CWT image with the spike frequency and the force painted in,
   or a waveform: whatever the model file says);
 * onnxruntime runs the model (``threads`` intra-op threads);
-* :class:`~bioai2d.classify.labels.VerdictAccumulator` combines the windows
-  of an episode so far.
+* :class:`~bioai2d.classify.labels.ContextAccumulator` combines the windows
+  of an episode so far with those of the earlier episodes of the same ongoing
+  gesture in the last ``context_s`` seconds (a pat, slap or press is many
+  short episodes; one of them says little about the emotion behind it).
 
 Every window of an episode yields one ``gesture`` and one ``emotion`` verdict
-on the episode so far (same ``start``: the agent pairs them, and asks again
-only if a later window changes the emotion), with the marginal probabilities
-and the joint label (``stroke/positive``) of the 24-way output.
+on the episode so far, in its context (same ``start``: the agent pairs them,
+and asks again only if a later window changes the emotion), with the marginal
+probabilities, the joint label (``stroke/positive``) of the 24-way output and
+the number of windows of evidence behind it (``windows``).
 
 Input: ``samples``, the bandpassed blocks (``filter.filtered``). The model
 file (``model``; default: the one shipped in the package, trained on
@@ -44,10 +47,20 @@ from pydantic import Field
 from bioai2d.classify.episodes import EpisodeConfig, EpisodeEnd, Window
 from bioai2d.classify.features import Featurizer
 from bioai2d.classify.frontend import EpisodeFrontEnd, FrontEndState
-from bioai2d.classify.labels import VerdictAccumulator, marginals
-from bioai2d.classify.model import ClassifierModel, ModelError, default_model_path, load_model
-from bioai2d.errors import InputError
+from bioai2d.classify.labels import (
+    CONTEXT_GAP_S,
+    CONTEXT_S,
+    ContextAccumulator,
+    marginals,
+)
+from bioai2d.classify.model import (
+    ClassifierModel,
+    ModelError,
+    default_model_path,
+    load_model,
+)
 from bioai2d.dsp.ratio import RatioMap
+from bioai2d.errors import InputError
 from bioai2d.messages import Emotion, Gesture, Message, SampleBlock
 from bioai2d.sensor.film import film_for_profile
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
@@ -55,12 +68,13 @@ from bioai2d.stage import Emitted, StageContext, StageParams, Transform
 
 @dataclass(frozen=True)
 class ClassifierHandover:
-    """What a classifier hands its successor: the segmentation and the open episode's evidence."""
+    """What a classifier hands its successor: the segmentation and the evidence so far."""
 
     rate: float
     episodes: EpisodeConfig
     state: FrontEndState
-    acc: dict[int, tuple[np.ndarray, int]]
+    acc: dict | None  # ContextAccumulator.state()
+    labels: int
     counters: dict[str, float]
 
 
@@ -75,13 +89,15 @@ class Classifier(Transform):
         threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op CPU threads")
         gap_s: float | None = Field(None, gt=0, le=60, allow_inf_nan=False, description="quiet time that ends an episode (s); default: the model's")
         lag_s: float | None = Field(None, gt=0, le=10, allow_inf_nan=False, description="decide about a sample this long after it (s; > the detector's refractory time); default: the model's")
+        context_s: float = Field(CONTEXT_S, ge=0, le=600, allow_inf_nan=False, description="also use the earlier episodes of the same gesture from this many seconds back (0 = each episode alone)")
+        context_gap_s: float = Field(CONTEXT_GAP_S, gt=0, le=600, allow_inf_nan=False, description="this long from one episode's last window to the next episode's first starts the context afresh (s)")
 
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
         self.model: ClassifierModel | None = None
         self.seg: EpisodeFrontEnd | None = None
         self.featurizer: Featurizer | None = None
-        self.acc: dict[int, VerdictAccumulator] = {}
+        self.acc: ContextAccumulator | None = None
         self.counters: dict[str, float] = {"windows": 0, "episodes": 0, "verdicts": 0, "late": 0, "spikes": 0,
                                            "feature_s": 0.0, "inference_s": 0.0}
 
@@ -115,6 +131,9 @@ class Classifier(Transform):
             raise InputError(f"{self.ctx.node}: windows of {sg.window // sg.factor} samples, "
                              f"the model wants {m.window}")
         self.featurizer = Featurizer(m.features, m.window, rate / sg.factor, self.episodes.window_s)
+        p = self.params
+        self.acc = ContextAccumulator(len(m.joint_labels), len(m.gestures), int(round(p.context_s * rate)),
+                                      int(round(p.context_gap_s * rate)))
 
     # ------------------------------------------------------------ messages
     def process(self, port: str, msg: Message) -> Emitted:
@@ -136,7 +155,6 @@ class Classifier(Transform):
         m, fz, seg = self.model, self.featurizer, self.seg
         for it in items:
             if isinstance(it, EpisodeEnd):
-                self.acc.pop(it.episode, None)
                 self.counters["episodes"] += 1
                 continue
             assert isinstance(it, Window)
@@ -147,17 +165,17 @@ class Classifier(Transform):
             self.counters["feature_s"] += t1 - t0
             self.counters["inference_s"] += time.perf_counter() - t1
             self.counters["windows"] += 1
-            p = self.acc.setdefault(it.episode, VerdictAccumulator(joint.size)).add(joint)
-            out.extend(self._messages(it, p))
+            p, n = self.acc.add(it.episode, it.start, it.end, joint)
+            out.extend(self._messages(it, p, n))
         self.counters["late"] = seg.segmenter.state.late if seg is not None else 0
         return out
 
-    def _messages(self, w: Window, p: np.ndarray) -> list[tuple[str, Message]]:
+    def _messages(self, w: Window, p: np.ndarray, n: int) -> list[tuple[str, Message]]:
         m = self.model
         pg, pe = marginals(p, len(m.gestures), len(m.emotions))
         j = int(p.argmax())
         joint, jp = m.joint_labels[j], float(p[j])
-        common = dict(index=w.end, rate=w.rate, start=w.episode, joint=joint, joint_prob=jp)
+        common = dict(index=w.end, rate=w.rate, start=w.episode, joint=joint, joint_prob=jp, windows=n)
         g = Gesture(label=m.gestures[int(pg.argmax())], probs=tuple(zip(m.gestures, map(float, pg))), **common)
         e = Emotion(label=m.emotions[int(pe.argmax())], probs=tuple(zip(m.emotions, map(float, pe))), **common)
         self.counters["verdicts"] += 1
@@ -175,11 +193,12 @@ class Classifier(Transform):
         if self.seg is None:
             return None
         return ClassifierHandover(self.seg.rate, self.episodes, self.seg.state.copy(),
-                                  {k: (a.logsum.copy(), a.count) for k, a in self.acc.items()}, dict(self.counters))
+                                  self.acc.state() if self.acc is not None else None,
+                                  len(self.model.joint_labels), dict(self.counters))
 
     def restore(self, state: Any) -> None:
         """Continue the predecessor's segmentation if the episode settings are the same (the
-        open episode goes on; its evidence so far is kept if the new model has the same labels);
+        open episode goes on; the evidence so far is kept if the new model has the same labels);
         otherwise start afresh at the next block."""
         if not isinstance(state, ClassifierHandover):
             return
@@ -188,8 +207,5 @@ class Classifier(Transform):
             return
         self._start(state.rate)
         self.seg.adopt(state.state)
-        for k, (logsum, count) in state.acc.items():
-            if logsum.size == len(self.model.joint_labels):
-                a = VerdictAccumulator(logsum.size)
-                a.logsum, a.count = logsum.copy(), count
-                self.acc[k] = a
+        if state.acc is not None and state.labels == len(self.model.joint_labels):
+            self.acc.restore(state.acc)

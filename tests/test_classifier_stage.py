@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from stages import Collect
 
 from bioai2d.classify.labels import EMOTIONS, GESTURES
 from bioai2d.classify.model import ModelError, default_model_path, load_model
@@ -18,7 +19,6 @@ from bioai2d.errors import UserError
 from bioai2d.messages import Emotion, Gesture
 from bioai2d.runtime import Runtime
 from bioai2d.sensor.scenario import load_scenario, timeline
-from stages import Collect
 
 FIXTURES = Path(__file__).parent / "data" / "classifier"
 
@@ -114,6 +114,61 @@ async def test_shipped_model_recognises_held_out_people_in_a_graph(tmp_path):
     assert acc[2] >= 0.55, acc
     stats = rt.nodes["classifier"].stage.metrics()
     assert stats["windows"] > 0 and stats["late_spikes"] == 0
+
+
+SLAPS = SCENARIO % """  - rest: 1.0
+  - {gesture: slap, emotion: negative, duration: 10.0, participant: 1}
+  - rest: 1.0"""
+
+
+async def test_verdicts_carry_the_context_of_the_same_gesture(tmp_path):
+    """A slap is one short episode; the verdict on each of a series of slaps combines the
+    earlier ones' windows (``windows`` counts them), unless ``context_s`` is 0."""
+    counts = {}
+    for k, params in enumerate(("{}", "{context_s: 0}")):
+        rt = Runtime(graph(tmp_path, params=params, scenario=SLAPS, name=f"c{k}.yaml"))
+        rt.build()
+        await rt.run()
+        got = [m for t, m in Collect.instances["sink"].got if t == "gesture"]
+        own: dict[int, int] = {}
+        counts[params] = []
+        assert len({m.start for m in got}) >= 3  # several episodes
+        for m in got:
+            own[m.start] = own.get(m.start, 0) + 1  # this episode's windows so far
+            counts[params].append((m.windows, own[m.start]))
+    ctx, alone = counts["{}"], counts["{context_s: 0}"]
+    assert len(ctx) == len(alone)
+    assert all(n == k for n, k in alone)
+    assert all(n >= k for n, k in ctx) and ctx[-1][0] > ctx[-1][1]
+
+
+async def test_the_stage_emits_what_eval_scores(tmp_path):
+    """The verdicts in a live graph are the offline pipeline's (bioai2d eval's): the same windows
+    (dataset.windows), features, model and context replay (labels.in_context)."""
+    from bioai2d.classify.dataset import windows
+    from bioai2d.classify.features import Featurizer
+    from bioai2d.classify.labels import CONTEXT_GAP_S, CONTEXT_S, in_context
+    from bioai2d.sensor.profile import default_profile
+    from bioai2d.sensor.simulator import simulate
+
+    sc = scenario_text(duration=3.0, rest=1.5, n_labels=5)
+    rt = Runtime(graph(tmp_path, scenario=sc, name="live.yaml"))
+    rt.build()
+    await rt.run()
+    live = [m for t, m in Collect.instances["sink"].got if t == "gesture"]
+    model = load_model(default_model_path())
+    res = simulate(default_profile(), load_scenario(tmp_path / "sc.yaml"))
+    wins = windows(res.samples, res.rate, model.episodes, model.meta["detector"])
+    assert len(wins) == len(live) >= 5
+    assert [(m.start, m.index) for m in live] == [(w.episode, w.end) for w in wins]
+    fz = Featurizer(model.features, model.window, res.rate / wins[0].factor, model.episodes.window_s)
+    P = model.predict(np.stack([fz(w) for w in wins]))
+    R = res.rate
+    C, n = in_context(np.array([w.episode for w in wins]), np.array([w.start for w in wins]),
+                      np.array([w.end for w in wins]), P, int(round(CONTEXT_S * R)), int(round(CONTEXT_GAP_S * R)))
+    for m, c, k in zip(live, C, n):
+        pg = c.reshape(len(GESTURES), len(EMOTIONS)).sum(1)
+        assert np.allclose([p for _, p in m.probs], pg, atol=1e-5) and m.windows == k
 
 
 async def test_verdicts_do_not_depend_on_the_block_size(tmp_path):
@@ -218,7 +273,8 @@ async def test_hot_swap_to_a_bad_model_keeps_the_old_one_and_a_good_one_swaps(tm
 # ----------------------------------------------------------------- torch vs ONNX
 
 
-@pytest.mark.parametrize("arch,shape", [("resnet", (1, 40, 64)), ("tcn", (2, 2000)), ("cnn_lstm", (2, 2000))])
+@pytest.mark.parametrize("arch,shape", [("resnet", (1, 40, 64)), ("resnet", (1, 48, 64)), ("tcn", (2, 2000)),
+                                        ("cnn_lstm", (2, 2000))])
 def test_onnx_export_agrees_with_torch(tmp_path, arch, shape):
     torch = pytest.importorskip("torch", reason="torch is not installed (pip install torch==2.13.0): "
                                                 "only the training side needs it")
@@ -236,7 +292,7 @@ def test_onnx_export_agrees_with_torch(tmp_path, arch, shape):
             if isinstance(mod, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
                 mod.running_mean.uniform_(-0.5, 0.5)
                 mod.running_var.uniform_(0.5, 2.0)
-    fc = FeatureConfig(kind="image" if arch == "resnet" else "waveform")
+    fc = FeatureConfig(kind="image" if arch == "resnet" else "waveform", timing=shape == (1, 48, 64))  # + timing strips
     meta = {"format": FORMAT, "version": 1, "model": arch, "labels": {"gestures": list(GESTURES), "emotions": list(EMOTIONS)},
             "features": fc.to_dict(), "episodes": EpisodeConfig().to_dict(), "rate": 10000.0, "factor": 5, "window": 2000}
     path = tmp_path / f"{arch}.onnx"
@@ -251,8 +307,9 @@ def test_onnx_export_agrees_with_torch(tmp_path, arch, shape):
 def test_a_model_for_another_sample_rate_is_refused_at_load():
     from types import SimpleNamespace
 
-    from bioai2d.stage import StageContext
     from bioai2d_plugins.classifier import Classifier
+
+    from bioai2d.stage import StageContext
 
     ctx = StageContext(node="classifier", profile=SimpleNamespace(adc=SimpleNamespace(rate=8000.0)))
     stage = Classifier(Classifier.Params(), ctx)

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from bioai2d.classify.dataset import from_recordings, read_labels
+from bioai2d.classify.dataset import from_recordings, previous_episode_ends, read_labels
 from bioai2d.classify.episodes import EpisodeConfig
 from bioai2d.cli import main
 from bioai2d.errors import InputError
@@ -61,6 +61,20 @@ def test_user_recording_with_its_labels_gives_labelled_windows(recording, tmp_pa
     assert set(ws2.gesture.tolist()) == {2, 7, 5}
 
 
+def test_each_window_knows_the_previous_episodes_end(recording):
+    """The segmenter's ``prev_last`` (for the timing strips) is the last spike of the episode
+    before; the same as what old caches derive from the windows' spikes."""
+    ws = from_recordings([(recording, None)], EpisodeConfig())
+    eps = np.unique(ws.episode)
+    assert len(eps) >= 3
+    first = ws.episode == eps[0]
+    assert (ws.prev_last[first] == -1).all()
+    for a, b in zip(eps[:-1], eps[1:]):
+        last_a = max(int(ws.window_spikes(i).max()) for i in np.flatnonzero(ws.episode == a))
+        assert (ws.prev_last[ws.episode == b] == last_a).all() and last_a < b + 1000
+    assert np.array_equal(previous_episode_ends(ws), ws.prev_last)
+
+
 @pytest.mark.parametrize("text, msg", [
     ("t_start,t_end,gesture\n0,1,stroke\n", "lacks emotion"),
     ("t_start,t_end,gesture,emotion\n2,1,stroke,positive\n", "t_start < t_end"),
@@ -86,13 +100,21 @@ def test_eval_prints_the_table_and_writes_confusion_pngs(recording, tmp_path, ca
     res = tmp_path / "r.json"
     assert main(["eval", "--recording", str(recording), "--png", str(out), "--json", str(res)]) == 0
     text = capsys.readouterr().out
-    assert "| default | resnet |" in text and "inference ms" in text
+    assert "Supp. Table 4 analogue" in text and "| default: resnet (cwt_freq_force" in text
+    assert "| default | resnet |" in text and "context (headline)" in text and "inference ms" in text
+    assert "accuracy against run time" in text and "context 10 s" in text
     for name in ("default_joint.png", "default_gesture.png", "default_emotion.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 500
     r = json.loads(res.read_text())[0]
+    assert r["headline"] == "context"
     cm = np.array(r["confusion_joint"])
-    assert cm.shape == (24, 24) and cm.sum() == r["episode"]["n"] > 0
+    # the confusion is at the headline level: one verdict per episode
+    assert cm.shape == (24, 24) and cm.sum() == r["context"]["n"] == r["episode"]["n"] > 0
     # only the three labelled rows have episodes
     assert set(np.flatnonzero(cm.sum(1)).tolist()) <= {2 * 3 + 0, 7 * 3 + 2, 5 * 3 + 1}
     assert 0 < r["feature_ms"] and 0 < r["inference_ms"]
+    # three trials; the 2 s stretches are at least as many as the trials, at most one per window
+    assert r["trial"]["n"] == 3 and 3 <= r["seg5s"]["n"] <= r["seg2s"]["n"] <= r["window"]["n"]
+    assert r["context_window"]["n"] == r["window"]["n"]
+    assert r["context_sweep"]["0"] == r["episode"]  # no context: the episode's own verdict

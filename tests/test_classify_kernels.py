@@ -4,13 +4,26 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bioai2d.classify.cwt import MorletBank, reference_cwt
 from bioai2d.classify.decimate import Decimator, decimation_factor, design
-from bioai2d.classify.episodes import EpisodeConfig, EpisodeEnd, EpisodeSegmenter, Window
+from bioai2d.classify.episodes import (
+    EpisodeConfig,
+    EpisodeEnd,
+    EpisodeSegmenter,
+    Window,
+)
 from bioai2d.classify.features import VARIANTS, FeatureConfig, Featurizer
-from bioai2d.classify.labels import JOINT, VerdictAccumulator, marginals
+from bioai2d.classify.labels import (
+    JOINT,
+    ContextAccumulator,
+    VerdictAccumulator,
+    combine,
+    in_context,
+    marginals,
+)
 from bioai2d.errors import ConfigError
 
 RATE = 10000.0
@@ -249,6 +262,30 @@ def test_frequency_strip_grows_with_the_spike_rate_and_force_strip_sits_in_its_c
     assert strip.argmax() == 32 and (strip > 0).sum() == 1
 
 
+def test_timing_strips_paint_the_pause_before_the_episode_and_the_time_into_it():
+    fc = FeatureConfig(timing=True)
+    fz = Featurizer(fc, 2000, 2000.0, 1.0)
+    assert fc.input_shape(2000) == (1, 48, 64)
+    base = a_window()
+
+    def at(start, episode, prev_last):
+        w = Window(episode=episode, k=0, start=start, end=start + 10000, rate=RATE, factor=5, signal=base.signal,
+                   spikes=base.spikes + start, touches=base.touches + [start, 0.0], prev_last=prev_last)
+        x = fz(w)
+        return x[0, 8:12], x[0, 12:16], x[0, 16:]
+
+    p1, i1, c1 = at(50000, 50000, 40000)  # 1 s after the previous episode, its first window
+    p2, i2, c2 = at(65000, 50000, 20000)  # 3 s after, 1.5 s into the episode
+    p0, _, _ = at(50000, 50000, -1)  # no episode before: the cap
+    assert np.ptp(p1) == 0 and p1[0, 0] == pytest.approx(np.log10(2.0)) and i1.max() == 0
+    assert p2[0, 0] == pytest.approx(np.log10(4.0)) and i2[0, 0] == pytest.approx(np.log10(2.5) / 1.5)
+    assert p0[0, 0] == pytest.approx(np.log10(11.0))
+    assert np.array_equal(c1, c2)  # the scalogram does not depend on the timing
+    # without the option the image and its first strips are what they were
+    plain = Featurizer(FeatureConfig(), 2000, 2000.0, 1.0)(base)
+    assert plain.shape == (1, 40, 64) and np.array_equal(plain[0, 8:], fz(base)[0, 16:])
+
+
 def test_waveform_features():
     fc = FeatureConfig(kind="waveform")
     x = Featurizer(fc, 2000, 2000.0, 1.0)(a_window())
@@ -283,3 +320,62 @@ def test_marginals_and_accumulator():
     assert out.sum() == pytest.approx(1.0)
     # two windows: pat/positive is the label both give substantial weight to
     assert out.argmax() == JOINT.index("pat/positive")
+
+
+def verdict(label, p=0.5):
+    """Joint probabilities leaning to ``label``."""
+    q = np.full(24, (1 - p) / 23)
+    q[JOINT.index(label)] = p
+    return q
+
+
+def test_context_with_no_history_is_the_episode_verdict():
+    rng = np.random.default_rng(3)
+    P = rng.dirichlet(np.ones(24), size=9)
+    episode = np.repeat([100, 9000, 30000], 3)
+    start = episode + np.tile([0, 5000, 10000], 3)
+    out, n = in_context(episode, start, start + 10000, P, context=0, gap=50000)
+    for j in range(3):
+        for k in range(3):
+            i = 3 * j + k
+            assert np.allclose(out[i], combine(P[3 * j:i + 1])) and n[i] == k + 1
+
+
+def test_context_carries_evidence_of_the_same_gesture_and_drops_it_at_a_change():
+    R = 10000
+    acc = ContextAccumulator(24, 8, context=10 * R, gap=5 * R)
+    # three slaps, 2 s apart, one window each: the evidence adds up
+    for j, lab in enumerate(["slap/negative", "slap/neutral", "slap/negative"]):
+        p, n = acc.add(episode=j * 2 * R, start=j * 2 * R, end=j * 2 * R + R, joint=verdict(lab))
+        assert n == j + 1
+    assert p.argmax() == JOINT.index("slap/negative")
+    # the same gesture 12 s later: all but the evidence of the last 10 s is forgotten
+    p, n = acc.add(episode=15 * R, start=15 * R - 1, end=16 * R - 1, joint=verdict("slap/positive"))
+    # (the gap since the last window, 10 s, also exceeds 5 s: afresh)
+    assert n == 1 and p.argmax() == JOINT.index("slap/positive")
+    p, n = acc.add(episode=19 * R, start=19 * R, end=20 * R, joint=verdict("slap/positive"))
+    assert n == 2
+    # another gesture: a new interaction
+    p, n = acc.add(episode=22 * R, start=22 * R, end=23 * R, joint=verdict("stroke/neutral"))
+    assert n == 1 and p.argmax() == JOINT.index("stroke/neutral")
+    # a hand-over keeps the context
+    twin = ContextAccumulator(24, 8, context=10 * R, gap=5 * R)
+    twin.restore(acc.state())
+    a = acc.add(episode=22 * R, start=23 * R, end=24 * R, joint=verdict("stroke/positive", 0.3))
+    b = twin.add(episode=22 * R, start=23 * R, end=24 * R, joint=verdict("stroke/positive", 0.3))
+    assert np.array_equal(a[0], b[0]) and a[1] == b[1] == 2
+
+
+def test_context_limits_old_evidence_but_keeps_the_whole_current_episode():
+    R = 10000
+    acc = ContextAccumulator(24, 8, context=3 * R, gap=5 * R)
+    for k in range(8):  # one 4.5 s stroke episode: all its windows count
+        p, n = acc.add(episode=0, start=k * R // 2, end=k * R // 2 + R, joint=verdict("stroke/positive"))
+    assert n == 8
+    counts = []
+    for k in range(4):  # the next stroke episode: only the first's windows of the last 3 s remain
+        p, n = acc.add(episode=6 * R, start=6 * R + k * R // 2, end=7 * R + k * R // 2, joint=verdict("stroke/negative"))
+        counts.append(n)
+    # the first episode's windows end at 1.0 .. 4.5 s: at 7.0 s those ending >= 4.0 s remain (2),
+    # at 7.5 s one, then none
+    assert counts == [3, 3, 3, 4] and p.argmax() == JOINT.index("stroke/negative")

@@ -65,6 +65,11 @@ class WindowSet:
     rate: float
     factor: int
     episodes: dict[str, Any] = field(default_factory=dict)
+    prev_last: np.ndarray | None = None  # (N,) the previous episode's last spike (-1: none); see Window
+
+    def __post_init__(self) -> None:
+        if self.prev_last is None:  # a cache written before the field existed
+            self.prev_last = previous_episode_ends(self)
 
     def __len__(self) -> int:
         return int(self.signal.shape[0])
@@ -98,7 +103,8 @@ class WindowSet:
             raise UserError("no labelled windows: the recordings held no gesture with spikes inside a labelled span")
         names: list[str] = []
         out: dict[str, list] = {k: [] for k in ("signal", "spike_count", "spikes", "touches", "start", "end",
-                                                 "episode", "k", "gesture", "emotion", "group", "span")}
+                                                 "episode", "k", "gesture", "emotion", "group", "span",
+                                                 "prev_last")}
         soff, toff, span0 = [0], [0], 0
         for p in parts:
             if p.rate != parts[0].rate or p.signal.shape[1] != parts[0].signal.shape[1]:
@@ -131,7 +137,26 @@ class WindowSet:
             toff=np.concatenate([[0], np.cumsum([len(t) for t in to])]).astype(np.int64),
             start=self.start[idx], end=self.end[idx], episode=self.episode[idx], k=self.k[idx],
             gesture=self.gesture[idx], emotion=self.emotion[idx], group=self.group[idx], span=self.span[idx],
-            participants=self.participants, rate=self.rate, factor=self.factor, episodes=self.episodes)
+            prev_last=self.prev_last[idx], participants=self.participants, rate=self.rate, factor=self.factor, episodes=self.episodes)
+
+
+def previous_episode_ends(ws: "WindowSet") -> np.ndarray:
+    """Each window's ``prev_last`` (the last spike of the participant's episode before its own,
+    -1 for the first) from the windows' own spikes: what the segmenter gives, as long as every
+    spike of the recording is in some window of the set (true of the simulator's sessions,
+    whose rests hold no spikes)."""
+    out = np.full(len(ws), -1, np.int64)
+    for g in np.unique(ws.group):
+        idx = np.flatnonzero(ws.group == g)
+        last: dict[int, int] = {}
+        for i in idx:
+            sp = ws.window_spikes(i)
+            if sp.size:
+                last[int(ws.episode[i])] = max(last.get(int(ws.episode[i]), -1), int(sp.max()))
+        eps = sorted(last)
+        prev = {e: (last[eps[j - 1]] if j else -1) for j, e in enumerate(eps)}
+        out[idx] = [prev.get(int(ws.episode[i]), -1) for i in idx]
+    return out
 
 
 def _index(names: list[str], n: str) -> int:
@@ -198,6 +223,7 @@ def windows_from_signal(samples: np.ndarray, rate: float, labels: list[dict[str,
         emotion=np.array([spans[j][3] for _, j in keep], dtype=np.int64),
         group=np.array([_index(names, spans[j][4]) for _, j in keep], dtype=np.int64),
         span=np.array([j for _, j in keep], dtype=np.int64),
+        prev_last=np.array([w.prev_last for w, _ in keep], dtype=np.int64),
         participants=names, rate=float(rate), factor=int(factor), episodes=config.to_dict())
 
 

@@ -77,7 +77,10 @@ class Window:
 
     ``signal``: decimated channel sum at ``rate / factor`` Hz, ``(end - start) / factor`` samples,
     sample j at index ``start + j * factor``; ``spikes``: spike indices; ``touches``:
-    ``(n, 2)`` of (index, force N) - all inside the window.
+    ``(n, 2)`` of (index, force N) - all inside the window. ``prev_last``: the last spike of
+    the episode before this one (-1 if none): the pause before the episode is a timing cue
+    (a press held still splits into an onset and a release episode, and the pause before the
+    release is how long it was held; slaps come at a person's own pace).
     """
 
     episode: int
@@ -89,6 +92,7 @@ class Window:
     signal: np.ndarray
     spikes: np.ndarray
     touches: np.ndarray
+    prev_last: int = -1
 
 
 @dataclass(frozen=True)
@@ -120,6 +124,7 @@ class EpisodeState:
     late: int = 0
     episodes: int = 0
     windows: int = 0
+    prev_last: int = -1  # the previous episode's last spike (-1: none yet)
 
     def copy(self) -> "EpisodeState":
         return copy.deepcopy(self)
@@ -250,7 +255,7 @@ class EpisodeSegmenter:
         touches = np.array(st.touches[t_lo:t_hi], dtype=np.float64).reshape(-1, 2)
         return Window(episode=st.open_start, k=st.k, start=ws, end=we, rate=self.rate, factor=self.factor,
                       signal=self._signal(ws, we), spikes=np.array(st.recent[lo:hi], dtype=np.int64),
-                      touches=touches)
+                      touches=touches, prev_last=st.prev_last)
 
     def _close(self) -> list:
         st = self.state
@@ -288,6 +293,7 @@ class EpisodeSegmenter:
                 s = st.spikes.pop(0)
                 bisect.insort(st.recent, s)
                 if st.open_start is None:
+                    st.prev_last = st.last_spike if st.episodes else -1
                     st.open_start = ((s - self.lead) // self.factor) * self.factor
                     st.k = st.emitted = 0
                     st.episodes += 1

@@ -8,6 +8,14 @@ Images (one channel, ``(1, H, scales... )``), top to bottom:
 * ``*force``: a strip painted, column by column, with the largest force of
   the touches in that column (0 where there was none: "the amplitude of the
   force");
+* ``timing`` (an option on any image variant, off in the seed's four): two
+  strips with the timing of the episode the window is in: the pause before
+  it (from the previous episode's last spike to this one's first window;
+  capped at ``PAUSE_CAP`` s) and how far into the episode the window starts.
+  A 1 s window cannot see how long a press was held (it splits into an onset
+  and a release episode, and the pause before the release is the hold) nor
+  how fast someone slaps; these are the seed's "duration and speed" cues,
+  known online from the spike stream alone;
 * the scalogram: |CWT| of the decimated channel sum on ``scales`` log-spaced
   frequencies from ``fmax`` (top) to ``fmin``, ``cols`` columns per window
   (:class:`~bioai2d.classify.cwt.MorletBank`).
@@ -39,6 +47,8 @@ from .cwt import bank
 from .episodes import Window
 
 VARIANTS = ("cwt", "cwt_freq", "cwt_force", "cwt_freq_force")
+#: The pause before an episode is capped at this (s): longer is "a new start" (and the first episode).
+PAUSE_CAP = 10.0
 KINDS = ("image", "waveform")
 
 
@@ -56,6 +66,7 @@ class FeatureConfig:
     amp_ref: float = 1e-5  # V
     force_ref: float = 1e-4  # N (the locator's force is a placeholder gain of the pulse sum)
     r_ex: float = 1e6  # ohm: voltage -> current for the charge channel
+    timing: bool = False  # the two timing strips (pause before the episode, time into it)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -76,7 +87,7 @@ class FeatureConfig:
         return "force" in self.variant
 
     def height(self) -> int:
-        return self.scales + 2 * self.strip
+        return self.scales + (4 if self.timing else 2) * self.strip
 
     def input_shape(self, n: int) -> tuple[int, ...]:
         """The model's input shape (without the batch) for windows of ``n`` decimated samples."""
@@ -112,9 +123,12 @@ class Featurizer:
         self.shape = c.input_shape(self.n)
 
     def __call__(self, w: Window) -> np.ndarray:
-        return self.features(w.signal, w.spikes, w.touches, w.start, w.end)
+        return self.features(w.signal, w.spikes, w.touches, w.start, w.end, w.episode, w.prev_last)
 
-    def features(self, signal: np.ndarray, spikes: np.ndarray, touches: np.ndarray, start: int, end: int) -> np.ndarray:
+    def features(self, signal: np.ndarray, spikes: np.ndarray, touches: np.ndarray, start: int, end: int,
+                 episode: int | None = None, prev_last: int = -1) -> np.ndarray:
+        """``episode``: the episode's first window start; ``prev_last``: the previous episode's
+        last spike (-1: none); both sample indices, used by the timing strips only."""
         c = self.config
         x = np.asarray(signal, dtype=np.float64)
         if x.size != self.n:
@@ -136,5 +150,14 @@ class Featurizer:
             strip = np.zeros(c.cols)
             np.maximum.at(strip, col, np.abs(t[:, 1]))
             img[0, S:2 * S, :] = (np.log10(1.0 + strip / c.force_ref) / 3.0)[None, :]
-        img[0, 2 * S:, :] = np.log10(1.0 + self.bank.image(x) / c.amp_ref) / 3.0
+        top = 2 * S
+        if c.timing and S:
+            per_s = (end - start) / self.window_s  # samples per second of the window's indices
+            ep = start if episode is None else int(episode)
+            pause = PAUSE_CAP if prev_last < 0 else min(PAUSE_CAP, max(0.0, (ep - prev_last) / per_s))
+            into = max(0.0, (start - ep) / per_s)
+            img[0, top:top + S, :] = math.log10(1.0 + pause)
+            img[0, top + S:top + 2 * S, :] = math.log10(1.0 + into) / 1.5
+            top += 2 * S
+        img[0, top:, :] = np.log10(1.0 + self.bank.image(x) / c.amp_ref) / 3.0
         return img
