@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from bioai2d.errors import ConfigError
+from bioai2d.locate import methods as M
 from bioai2d.locate.methods import (METHODS, NEAR_ELECTRODE, NON_FINITE, OFF_PAD, OK, OVERLAP, SAT_FIT, SATURATED,
                                     SIGN_MIXED, TOO_SMALL, TouchLocator)
 from bioai2d.locate.model import model_for_film
@@ -171,6 +172,45 @@ def test_one_pulse_path_agrees_with_the_vectorised_one(film, locators):
                 tol = 0.01 + 0.03 * math.sqrt(many.vxx[i] + many.vyy[i])
                 assert abs(one.x - many.x[i]) < tol and abs(one.y - many.y[i]) < tol, (m, i)
                 assert one.cov[0] == pytest.approx(many.vxx[i], rel=2e-2, abs=1e-9)
+
+
+@pytest.mark.parametrize("n", [16, 128])
+def test_the_one_pulse_table_lookup_is_the_vectorised_one(model, n):
+    # the scalar lookup finds each curve's segment through buckets and keeps the
+    # cells' coefficients; it must give the vectorised table's numbers, also at
+    # the curves' own nodes, at bucket edges, at the ends and far beyond the table
+    T = TouchLocator(model, "isoline", table=n).table
+    rng = np.random.default_rng(7)
+    rl, r0, k, nb = T._scalar[0], T._scalar[4], T._scalar[5], T._scalar[6]
+    edges = r0 + np.arange(0, int(nb), 37) / k
+    special = np.concatenate([np.asarray(rl[::7]), edges, np.nextafter(edges, -1.0), [rl[0], rl[-1], -0.5, 1.7]])
+    rx = np.concatenate([rng.uniform(-0.2, 1.2, 3000), special, rng.uniform(0.3, 0.7, special.size)])
+    ry = np.concatenate([rng.uniform(-0.2, 1.2, 3000), rng.permutation(special), special])
+    want = T.lookup(rx, ry)
+    got = np.array([M._lookup_one(T, a, b) for a, b in zip(rx.tolist(), ry.tolist())])
+    scale = np.maximum(np.abs(want), 1.0)
+    assert np.all(np.abs(got - want) <= 1e-9 * scale), np.abs(got - want).max(axis=0)
+
+
+@pytest.mark.parametrize("method", ["ratio", "ratio_approx", "ratio3", "isoline"])
+def test_the_closed_form_methods_one_pulse_path_is_the_vectorised_one_to_round_off(film, locators, method):
+    # (no iteration: the two paths are the same arithmetic, whatever the input's
+    # type or the noise's form)
+    rng = np.random.default_rng(11)
+    xs = rng.uniform(-2, 102, (400, 2))
+    a = film.split(np.clip(xs[:, 0], 0, W), np.clip(xs[:, 1], 0, H)) * rng.choice([-0.01, 0.01], (400, 1))
+    a = a + rng.normal(0, 3e-5, a.shape)
+    sig = rng.uniform(0.5, 2, (400, 4)) * 2e-5
+    loc = locators[method]
+    for noise, many in ((sig, loc.locate(a, sig)), (2e-5, loc.locate(a, 2e-5))):
+        for i in range(400):
+            s_i = noise if np.ndim(noise) == 0 else (noise[i].tolist() if i % 2 else noise[i])
+            one = loc.locate_one(tuple(a[i].tolist()) if i % 3 else a[i], s_i)
+            assert (one.reason, one.flags) == (int(many.reason[i]), int(many.flags[i])), (method, i)
+            got = (one.x, one.y, *one.cov, one.amplitude)
+            want = (many.x[i], many.y[i], many.vxx[i], many.vxy[i], many.vyy[i], many.amplitude[i])
+            assert all(type(v) is float for v in got)
+            assert np.allclose(got, want, rtol=1e-9, atol=1e-12 * (1 + abs(want[2]) + abs(want[4]))), (method, i)
 
 
 # ------------------------------------------------------------------ numerical care

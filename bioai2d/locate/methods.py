@@ -188,6 +188,23 @@ class IsolineTable:
         self.table = np.stack([px, py, d, G[:, 0, 0], G[:, 0, 1], G[:, 1, 0], G[:, 1, 1]], axis=-1)
         self.table = self.table.reshape(n, n, 7)
         self.table.setflags(write=False)
+        # (for the one-pulse path, :func:`_lookup_one`: per axis the curve as Python
+        # lists, with its node positions and slopes already in table steps, and
+        # buckets over the ratio giving each one's first segment (a bisection of
+        # the 1001 nodes costs more); the end slopes; the cells' bilinear
+        # coefficients, built as touched)
+        self._sx = float((cx.r[-1] - cx.r[-2]) / (cx.pos[-1] - cx.pos[-2]))
+        self._sy = float((cy.r[-1] - cy.r[-2]) / (cy.pos[-1] - cy.pos[-2]))
+        self._cells: dict[int, tuple[float, ...]] = {}
+        axes = []
+        for c, lo, h in ((cx, self.u0, self.hu), (cy, self.v0, self.hv)):
+            rl = c.r.tolist()
+            nb = 4 * len(rl)
+            k = nb / (rl[-1] - rl[0])
+            first = np.clip(np.searchsorted(c.r, rl[0] + np.arange(nb) / k, side="right") - 1, 0, len(rl) - 2)
+            axes.append((rl, [(p - lo) / h for p in c._pl], [s / h for s in c._sl], first.tolist(), rl[0], k,
+                         float(nb), len(rl) - 2))
+        self._scalar = (*axes[0], *axes[1], n - 1.0, n - 2, n, self._cells)
 
     def lookup(self, rx, ry) -> np.ndarray:
         """(..., 7): x, y, distance outside the image (in ratio), dx/drx, dx/dry, dy/drx, dy/dry."""
@@ -211,13 +228,33 @@ class IsolineTable:
         return out
 
     def _beyond(self, u, v, rx, ry):
-        cx, cy = self.curves
         ou = np.maximum(self.u0 - u, 0) + np.maximum(u - self.u1, 0)
         ov = np.maximum(self.v0 - v, 0) + np.maximum(v - self.v1, 0)
         # (in ratio units, through the end slopes of the curves)
-        sx = (cx.r[-1] - cx.r[-2]) / (cx.pos[-1] - cx.pos[-2])
-        sy = (cy.r[-1] - cy.r[-2]) / (cy.pos[-1] - cy.pos[-2])
-        return np.hypot(ou * sx, ov * sy)
+        return np.hypot(ou * self._sx, ov * self._sy)
+
+    def _beyond_one(self, u: float, v: float) -> float:
+        ou = max(self.u0 - u, 0.0) + max(u - self.u1, 0.0)
+        ov = max(self.v0 - v, 0.0) + max(v - self.v1, 0.0)
+        return math.hypot(ou * self._sx, ov * self._sy)
+
+    def _cell(self, i: int, j: int) -> tuple[float, ...]:
+        """Cell (i, j)'s bilinear coefficients for :func:`_lookup_one`: per column
+        ``q00, q10 - q00, q01 - q00, q11 - q10 - q01 + q00`` (x, y, then the four of
+        dxy/dr) and, after x and y, the corners' least distance (see :meth:`lookup`)."""
+        t = self.table
+        c00, c10, c01, c11 = t[i, j].tolist(), t[i + 1, j].tolist(), t[i, j + 1].tolist(), t[i + 1, j + 1].tolist()
+        out: list[float] = []
+        for q in (0, 1, 2, 3, 4, 5, 6):
+            if q == 2:
+                out.append(min(c00[2], c10[2], c01[2], c11[2]))
+            else:
+                out += [c00[q], c10[q] - c00[q], c01[q] - c00[q], (c11[q] - c10[q]) - (c01[q] - c00[q])]
+        cells = self._cells
+        if len(cells) >= 4096:  # (bounded, ~3.5 MB: a 2048 table has 4M cells; touches revisit few)
+            cells.clear()
+        cells[i * self.n + j] = c = tuple(out)
+        return c
 
 
 def _curve_inverse(c: AxisCurve, pos: np.ndarray) -> np.ndarray:
@@ -306,6 +343,10 @@ class TouchLocator:
         self.tolerance = float(tolerance)
         self.misfit_max = float(misfit_max)
         self.near_radius = model.near_radius if near_radius is None else float(near_radius)
+        # (constants of the one-pulse path, :func:`_one`)
+        self._fitted = method in FITTED
+        self._wh = (model.width, model.height)
+        self._electrodes = model.electrode_list
         self.curves: tuple[AxisCurve, AxisCurve] | None = None
         self.table: IsolineTable | None = None
         if method == "ratio":
@@ -416,8 +457,8 @@ class TouchLocator:
         model and arithmetic as the vectorised path, to round-off (tested).
         ``misfit``: the detector's (flags ``overlap`` above ``misfit_max``)."""
         est = _one(self, amplitudes, sigma, peak)
-        if est.reason == OK and misfit > self.misfit_max:
-            est = Estimate(est.x, est.y, est.cov, est.amplitude, est.reason, est.flags | OVERLAP, est.chi2)
+        if misfit > self.misfit_max and est.reason == OK:
+            est = _estimate(est.x, est.y, est.cov, est.amplitude, est.reason, est.flags | OVERLAP, est.chi2)
         return est
 
     # per-axis ratio maps
@@ -766,25 +807,52 @@ def _table(model: ForwardModel, n: int) -> IsolineTable:
 # ------------------------------------------------------------------ scalar path
 
 
+def _estimate(x, y, cov, amplitude, reason, flags, chi2):
+    """``Estimate(...)`` without the frozen dataclass's per-field ``object.__setattr__``
+    (0.9 us of a 4 us isoline call): the same object, its fields set in one go."""
+    e = _new(Estimate)
+    d = e.__dict__
+    d["x"] = x
+    d["y"] = y
+    d["cov"] = cov
+    d["amplitude"] = amplitude
+    d["reason"] = reason
+    d["flags"] = flags
+    d["chi2"] = chi2
+    return e
+
+
+_new = object.__new__
+
+
 def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
-    # (written out for four channels: this runs once per spike in the stage)
-    a0, a1, a2, a3 = (float(v) for v in amplitudes)
+    # (written out for four channels, in plain floats with the constants in
+    # locals: this runs once per spike in the stage, and every attribute
+    # lookup, call or temporary object shows in its ~4 us)
+    a0, a1, a2, a3 = amplitudes
+    a0, a1, a2, a3 = float(a0), float(a1), float(a2), float(a3)
     if isinstance(sigma, (int, float)):
         s0 = s1 = s2 = s3 = float(sigma)
     else:
         sg = [float(v) for v in sigma]
         s0, s1, s2, s3 = sg * 4 if len(sg) == 1 else sg
-    isf = math.isfinite
-    if not (isf(a0) and isf(a1) and isf(a2) and isf(a3) and isf(s0) and isf(s1) and isf(s2) and isf(s3)
-            and max(abs(a0), abs(a1), abs(a2), abs(a3), s0, s1, s2, s3) <= SANE and min(s0, s1, s2, s3) >= 0):
+    # finite, and within SANE (NaN fails every comparison, +-inf the bounds)
+    if not (-SANE <= a0 <= SANE and -SANE <= a1 <= SANE and -SANE <= a2 <= SANE and -SANE <= a3 <= SANE
+            and 0.0 <= s0 <= SANE and 0.0 <= s1 <= SANE and 0.0 <= s2 <= SANE and 0.0 <= s3 <= SANE):
         return _NONE[NON_FINITE]
     s = ((a0 + a1) + a2) + a3
-    if abs(s) <= L.min_sum or abs(s) <= L.min_snr * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3):
+    S = -s if s < 0 else s
+    if S <= L.min_sum or S <= L.min_snr * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3):
         return _NONE[TOO_SMALL]
-    sign = -1.0 if s < 0 else 1.0
-    b0, b1, b2, b3 = a0 * sign, a1 * sign, a2 * sign, a3 * sign
+    if s < 0:
+        sign = -1.0
+        b0, b1, b2, b3 = -a0, -a1, -a2, -a3
+    else:
+        sign = 1.0
+        b0, b1, b2, b3 = a0, a1, a2, a3
     meth = L.method
-    if meth in FITTED:
+    fitted = L._fitted
+    if fitted:
         k = L.mixed_k
         if b0 < -k * s0 or b1 < -k * s1 or b2 < -k * s2 or b3 < -k * s3:
             return _NONE[SIGN_MIXED]
@@ -794,25 +862,30 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
     elif b0 < 0 or b1 < 0 or b2 < 0 or b3 < 0:
         return _NONE[SIGN_MIXED]
     sat = None
-    if L.saturation is not None:
-        lim = L.saturation
+    lim = L.saturation
+    if lim is not None:
         sat = [abs(a0) >= lim, abs(a1) >= lim, abs(a2) >= lim, abs(a3) >= lim]
         if peak is not None and len(peak) == 4:
-            sat = [q or (isf(float(pk)) and abs(float(pk)) >= lim) for q, pk in zip(sat, peak)]
+            sat = [q or (math.isfinite(float(pk)) and abs(float(pk)) >= lim) for q, pk in zip(sat, peak)]
         n_sat = sum(sat)
-        if n_sat > (1 if meth in FITTED else 0):
+        if n_sat > (1 if fitted else 0):
             return _NONE[SATURATED]
         if not n_sat:
             sat = None
         else:  # rare: the vectorised path's grid start (a railed channel spoils the table's)
             return L.locate(np.array([[a0, a1, a2, a3]]), np.array([[s0, s1, s2, s3]]),
                             None if peak is None or len(peak) != 4 else np.array([peak], dtype=np.float64)).one(0)
-    floor = 1e-9 * abs(s) + 1e-300
-    s0, s1, s2, s3 = max(s0, floor), max(s1, floor), max(s2, floor), max(s3, floor)
+    # (a zero sigma, digital silence, would give infinite weights)
+    floor = 1e-9 * S + 1e-300
+    if s0 < floor:
+        s0 = floor
+    if s1 < floor:
+        s1 = floor
+    if s2 < floor:
+        s2 = floor
+    if s3 < floor:
+        s3 = floor
     v0, v1, v2, v3 = s0 * s0, s1 * s1, s2 * s2, s3 * s3
-    S = abs(s)
-    m = L.model
-    W, H = m.width, m.height
     flags = 0
     chi2 = 0.0
     amp = S
@@ -824,27 +897,33 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
         q0, q1, q2, q3 = c0 * c0 / C, c1 * c1 / C, c2 * c2 / C, c3 * c3 / C
         gx0, gx1, gx2, gx3 = rx * q0, rx * q1, (rx - 1.0) * q2, (rx - 1.0) * q3
         gy0, gy1, gy2, gy3 = ry * q0, (ry - 1.0) * q1, (ry - 1.0) * q2, ry * q3
+        cxx = v0 * gx0 * gx0 + v1 * gx1 * gx1 + v2 * gx2 * gx2 + v3 * gx3 * gx3
+        cxy = v0 * gx0 * gy0 + v1 * gx1 * gy1 + v2 * gx2 * gy2 + v3 * gx3 * gy3
+        cyy = v0 * gy0 * gy0 + v1 * gy1 * gy1 + v2 * gy2 * gy2 + v3 * gy3 * gy3
     else:
         rx, ry = (b0 + b1) / S, (b0 + b3) / S
-        gx0, gx1, gx2, gx3 = (1.0 - rx) / S, (1.0 - rx) / S, -rx / S, -rx / S
-        gy0, gy1, gy2, gy3 = (1.0 - ry) / S, -ry / S, -ry / S, (1.0 - ry) / S
-    cxx = v0 * gx0 * gx0 + v1 * gx1 * gx1 + v2 * gx2 * gx2 + v3 * gx3 * gx3
-    cxy = v0 * gx0 * gy0 + v1 * gx1 * gy1 + v2 * gx2 * gy2 + v3 * gx3 * gy3
-    cyy = v0 * gy0 * gy0 + v1 * gy1 * gy1 + v2 * gy2 * gy2 + v3 * gy3 * gy3
+        # d rx / d b = (1 - rx, 1 - rx, -rx, -rx) / S, d ry / d b = (1 - ry, -ry, -ry, 1 - ry) / S
+        px, qx, py, qy = (1.0 - rx) / S, rx / S, (1.0 - ry) / S, ry / S
+        cxx = (v0 + v1) * (px * px) + (v2 + v3) * (qx * qx)
+        cxy = (v0 * py - v1 * qy) * px + (v2 * qy - v3 * py) * qx
+        cyy = (v0 + v3) * (py * py) + (v1 + v2) * (qy * qy)
+    W, H = L._wh
     if L.curves is not None:
         cx, cy = L.curves
         x, mx = cx.one(rx)
         y, my = cy.one(ry)
         if x < 0 or x > W or y < 0 or y > H:
-            flags |= OFF_PAD
-        x, y = min(max(x, 0.0), W), min(max(y, 0.0), H)
+            flags = OFF_PAD
+        x = 0.0 if x < 0.0 else (W if x > W else x)
+        y = 0.0 if y < 0.0 else (H if y > H else y)
         cov = (cxx * mx * mx, cxy * mx * my, cyy * my * my)
     else:
         x, y, d, g00, g01, g10, g11 = _lookup_one(L.table, rx, ry)
         if d > L.off_k * math.sqrt((cxx + cyy) / 2) + 1e-9:
-            flags |= OFF_PAD
-        x, y = min(max(x, 0.0), W), min(max(y, 0.0), H)
-        if meth == "isoline":
+            flags = OFF_PAD
+        x = 0.0 if x < 0.0 else (W if x > W else x)
+        y = 0.0 if y < 0.0 else (H if y > H else y)
+        if not fitted:
             # G Cr G'
             e00 = g00 * cxx + g01 * cxy
             e01 = g00 * cxy + g01 * cyy
@@ -852,6 +931,7 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
             e11 = g10 * cxy + g11 * cyy
             cov = (e00 * g00 + e01 * g01, e00 * g10 + e01 * g11, e10 * g10 + e11 * g11)
         else:
+            m = L.model
             w = [1.0 / v0, 1.0 / v1, 1.0 / v2, 1.0 / v3]
             if sat is not None:
                 w = [0.0 if q else wk for q, wk in zip(sat, w)]
@@ -865,48 +945,81 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
             if chi2 > L.chi2_max:
                 flags |= POOR_FIT
             fit_xy = x, y
-            if meth == "bayes" and isf(cov[0]) and isf(cov[1]) and isf(cov[2]):
+            if meth == "bayes" and math.isfinite(cov[0]) and math.isfinite(cov[1]) and math.isfinite(cov[2]):
                 r = _posterior_one(_post_tables(m), [b0, b1, b2, b3], w, x, y, cov[0], cov[2])
                 if r is not None:
                     x, y, cov = r
-    if not (isf(x) and isf(y) and isf(cov[0]) and isf(cov[1]) and isf(cov[2]) and isf(amp)):
+    c0, c1, c2 = cov
+    # (x - x is 0 for a finite x, NaN for inf and NaN)
+    if not (x - x == 0.0 and y - y == 0.0 and c0 - c0 == 0.0 and c1 - c1 == 0.0 and c2 - c2 == 0.0
+            and amp - amp == 0.0):
         return _NONE[TOO_SMALL]  # (cannot happen with screened input; never NaN out)
     r = L.near_radius
-    for ex, ey in m.electrode_list:
-        if abs(x - ex) < r and abs(y - ey) < r and math.hypot(x - ex, y - ey) < r:
+    for ex, ey in L._electrodes:
+        if -r < x - ex < r and -r < y - ey < r and math.hypot(x - ex, y - ey) < r:
             flags |= NEAR_ELECTRODE
             break
     if meth == "bayes":  # (the prior pulls a touch on an electrode inwards; the fit says where it is)
         fx_, fy_ = fit_xy
-        if any(math.hypot(fx_ - ex, fy_ - ey) < r for ex, ey in m.electrode_list):
+        if any(math.hypot(fx_ - ex, fy_ - ey) < r for ex, ey in L._electrodes):
             flags |= NEAR_ELECTRODE
-    return Estimate(x, y, cov, amp * sign, OK, flags, chi2)
+    return _estimate(x, y, cov, amp * sign, OK, flags, chi2)
 
 
 _NONE = {r: Estimate(0.0, 0.0, (0.0, 0.0, 0.0), 0.0, r, 0, 0.0) for r in range(len(REASONS))}
 
 
-def _lookup_one(T: IsolineTable, rx: float, ry: float) -> list[float]:
-    n = T.n
-    cx, cy = T.curves
-    u, _ = cx.one(rx)
-    v, _ = cy.one(ry)
-    fu = min(max((u - T.u0) / T.hu, 0.0), n - 1.0)
-    fv = min(max((v - T.v0) / T.hv, 0.0), n - 1.0)
-    i = min(int(fu), n - 2)
-    j = min(int(fv), n - 2)
+def _lookup_one(T: IsolineTable, rx: float, ry: float):
+    """:meth:`IsolineTable.lookup` for one point: x, y, d, dx/drx, dx/dry, dy/drx, dy/dry."""
+    (rl, fl, sl, bl, r0, k, nb, last, ql, gl, tl, cl, q0, kq, nq, lastq, n1, n2, n, cells) = T._scalar
+    # each curve's segment (bisect_right - 1, clipped to the end segments): the
+    # bucket's first, then forward (buckets hold ~1 node: 4 per node on average)
+    t = (rx - r0) * k
+    if t < 0.0:
+        i = 0
+    elif t >= nb:
+        i = last
+    else:
+        i = bl[int(t)]
+        while i > 0 and rl[i] > rx:  # (round-off at a bucket's edge)
+            i -= 1
+        while i < last and rl[i + 1] <= rx:
+            i += 1
+    t = (ry - q0) * kq
+    if t < 0.0:
+        j = 0
+    elif t >= nq:
+        j = lastq
+    else:
+        j = cl[int(t)]
+        while j > 0 and ql[j] > ry:
+            j -= 1
+        while j < lastq and ql[j + 1] <= ry:
+            j += 1
+    # the position in table steps (the curves' u and v, less the table's origin, over its step)
+    fu = fl[i] + (rx - rl[i]) * sl[i]
+    fv = gl[j] + (ry - ql[j]) * tl[j]
+    beyond = fu < 0.0 or fu > n1 or fv < 0.0 or fv > n1
+    if beyond:
+        ou, ov = fu, fv
+    fu = 0.0 if fu < 0.0 else (n1 if fu > n1 else fu)
+    fv = 0.0 if fv < 0.0 else (n1 if fv > n1 else fv)
+    i = int(fu)
+    if i > n2:
+        i = n2
+    j = int(fv)
+    if j > n2:
+        j = n2
     a, b = fu - i, fv - j
-    rows = T.__dict__.get("_rows")
-    if rows is None:  # the table as Python lists, for the one-pulse path (built on first use)
-        rows = T.__dict__["_rows"] = T.table.reshape(n * n, 7).tolist()
-    k = i * n + j
-    c00, c10, c01, c11 = rows[k], rows[k + n], rows[k + 1], rows[k + n + 1]
-    w00, w10, w01, w11 = (1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b
-    out = [p * w00 + q * w10 + r * w01 + z * w11 for p, q, r, z in zip(c00, c10, c01, c11)]
-    out[2] = min(c00[2], c10[2], c01[2], c11[2])  # (see IsolineTable.lookup)
-    if u < T.u0 or u > T.u1 or v < T.v0 or v > T.v1:
-        out[2] += float(T._beyond(np.float64(u), np.float64(v), rx, ry))
-    return out
+    c = cells.get(i * n + j)
+    if c is None:
+        c = T._cell(i, j)
+    (x0, xa, xb, xab, y0, ya, yb, yab, d, p0, pa, pb, pab, q0, qa, qb, qab, r0, ra, rb, rab, z0, za, zb, zab) = c
+    if beyond:
+        d += T._beyond_one(T.u0 + ou * T.hu, T.v0 + ov * T.hv)
+    return (x0 + a * xa + b * (xb + a * xab), y0 + a * ya + b * (yb + a * yab), d,
+            p0 + a * pa + b * (pb + a * pab), q0 + a * qa + b * (qb + a * qab),
+            r0 + a * ra + b * (rb + a * rab), z0 + a * za + b * (zb + a * zab))
 
 
 def _eval_one(m: ForwardModel, x: float, y: float):

@@ -266,6 +266,8 @@ class AxisCurve:
         # plain lists for the one-pulse path (bisect on a list beats numpy per call)
         object.__setattr__(self, "_rl", self.r.tolist())
         object.__setattr__(self, "_pl", self.pos.tolist())
+        rl, pl = self._rl, self._pl
+        object.__setattr__(self, "_sl", [(pl[i + 1] - pl[i]) / (rl[i + 1] - rl[i]) for i in range(len(rl) - 1)])
 
     def one(self, r: float) -> tuple[float, float]:
         rl, pl = self._rl, self._pl
@@ -274,7 +276,7 @@ class AxisCurve:
             i = 0
         elif i > len(rl) - 2:
             i = len(rl) - 2
-        slope = (pl[i + 1] - pl[i]) / (rl[i + 1] - rl[i])
+        slope = self._sl[i]
         return pl[i] + (r - rl[i]) * slope, slope
 
 
