@@ -24,15 +24,17 @@ overlap).
 
 from __future__ import annotations
 
+import bisect
 import math
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+import numpy as np
 from pydantic import Field
 
 from bioai2d.errors import ConfigError, InputError, Problem
 from bioai2d.locate.calibration import Calibration
-from bioai2d.locate.force import ForceCurve, profile_curve
+from bioai2d.locate.force import F_MAX, ForceCurve, profile_curve
 from bioai2d.locate.methods import FLAGS, OK, REASONS, TouchLocator
 from bioai2d.locate.model import model_for_film
 from bioai2d.messages import Message, Spike, Touch
@@ -48,6 +50,46 @@ def _profile_force(profile) -> ForceCurve:
     if c is None:
         c = _CURVES[key] = profile_curve(profile)
     return c
+
+
+class _OneForce:
+    """``ForceCurve.one`` for one amplitude, in plain Python floats: the curve's
+    numpy calls on a scalar were ~15 us a touch. The same formula (log-log
+    linear between the points, proportional below them, the last segment
+    extended above, clipped to 0..F_MAX, F_MAX if not finite), equal to the
+    curve's own to a few ulps (math.log/exp against numpy's)."""
+
+    def __init__(self, curve: ForceCurve):
+        self.a0, self.a1 = float(curve.amplitude[0]), float(curve.amplitude[-1])
+        self.f0 = float(curve.force[0])
+        self.la = np.log(np.asarray(curve.amplitude, dtype=float)).tolist()
+        self.lf = np.log(np.asarray(curve.force, dtype=float)).tolist()
+        # np.interp's slopes, (fp[j+1] - fp[j]) / (xp[j+1] - xp[j])
+        self.slopes = [(f1 - f0) / (a1 - a0) for a0, a1, f0, f1 in zip(self.la, self.la[1:], self.lf, self.lf[1:])]
+
+    def __call__(self, amplitude: float) -> float:
+        a = abs(float(amplitude))
+        if not math.isfinite(a):
+            return F_MAX
+        if a < self.a0:
+            f = self.f0 * a / self.a0
+        else:
+            la, xp = math.log(a), self.la
+            if a > self.a1:
+                e = self.lf[-1] + self.slopes[-1] * (la - xp[-1])
+                f = math.exp(e) if e < 700.0 else math.inf  # (math.exp raises where numpy gives inf)
+            else:
+                j = bisect.bisect_right(xp, la) - 1
+                if j < 0:
+                    lf = self.lf[0]
+                elif j >= len(xp) - 1:
+                    lf = self.lf[-1]
+                else:
+                    lf = self.slopes[j] * (la - xp[j]) + self.lf[j]
+                f = math.exp(lf)
+        if not math.isfinite(f):
+            return F_MAX
+        return min(max(f, 0.0), F_MAX)
 
 
 class Locator(Transform):
@@ -133,6 +175,7 @@ class Locator(Transform):
                                 else _profile_force(ctx.profile))
         else:
             self.force_curve = None
+        self._force = _OneForce(self.force_curve) if self.force_curve is not None else None
         self.counters: dict[str, int] = {r: 0 for r in REASONS}
         for _, name in FLAGS:
             self.counters.setdefault(name, 0)
@@ -162,10 +205,10 @@ class Locator(Transform):
         for f in flags:
             self.counters[f] += 1
         a = abs(est.amplitude)
-        if self.force_curve is None:
+        if self._force is None:
             force = a * float(self.params.force_per_volt)
         else:
-            force = self.force_curve.one(a)
+            force = self._force(a)
         snr = msg.pulse_snr if msg.pulse_snr > 0 else msg.snr
         vxx, vxy, vyy = est.cov
         touch = Touch(

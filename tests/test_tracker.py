@@ -260,3 +260,117 @@ def test_stacking_never_emits_non_finite_values(loc, pulses):
     out += tr.flush(RATE)
     for u in out:
         assert all(math.isfinite(v) for v in (u.x, u.y, u.vx, u.vy, u.sigma, u.speed))
+
+
+class _MatrixTracker(Tracker):
+    """A reference: the tracker's Kalman algebra written as the textbook matrix
+    forms in numpy (F, Q, S^-1, K per model). The kernel does the same algebra in
+    closed form on floats (for speed); both must tell the same story."""
+
+    def _models(self, dt):
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        Q1 = np.array([[dt ** 4 / 4, 0, dt ** 3 / 2, 0], [0, dt ** 4 / 4, 0, dt ** 3 / 2],
+                       [dt ** 3 / 2, 0, dt * dt, 0], [0, dt ** 3 / 2, 0, dt * dt]])
+        out = [(F, self.config.accel ** 2 * Q1)]
+        if self.config.smooth_accel > 0:
+            out.append((F, self.config.smooth_accel ** 2 * Q1))
+        return out + [(np.diag([1.0, 1.0, 0.0, 0.0]), np.diag([self.HOLD_Q * dt] * 2 + [1e-6] * 2))]
+
+    @staticmethod
+    def _full(P):
+        M = np.zeros((4, 4))
+        M[np.triu_indices(4)] = P
+        return M + np.triu(M, 1).T
+
+    @staticmethod
+    def _kf(x, P, z, R):
+        S = P[:2, :2] + R
+        nu = z - x[:2]
+        K = P[:, :2] @ np.linalg.inv(S)
+        like = math.exp(-0.5 * float(nu @ np.linalg.solve(S, nu))) / math.sqrt(np.linalg.det(S))
+        Pn = P - K @ P[:2, :]
+        return x + K @ nu, 0.5 * (Pn + Pn.T), like
+
+    def _gate(self, t, dt, x, y, R):
+        F, Q = self._models(dt)[0]
+        xc, Pc = F @ np.array(t.cv[0]), F @ self._full(t.cv[1]) @ F.T + Q
+        S = Pc[:2, :2] + np.array([[R[0], R[1]], [R[1], R[2]]])
+        nu = np.array([x, y]) - xc[:2]
+        d2 = float(nu @ np.linalg.solve(S, nu))
+        return d2 + math.log(np.linalg.det(S)) if d2 < self.config.gate else None
+
+    def _cv(self, t, dt, x, y, R):
+        F, Q = self._models(dt)[0]
+        xn, Pn, _ = self._kf(F @ np.array(t.cv[0]), F @ self._full(t.cv[1]) @ F.T + Q, np.array([x, y]),
+                             np.array([[R[0], R[1]], [R[1], R[2]]]))
+        t.cv = (tuple(xn), tuple(Pn[np.triu_indices(4)]))
+
+    def _imm(self, t, dt, x, y, R):
+        models = self._models(dt)
+        k = len(models)
+        Pi = np.full((k, k), (1 - self.STAY) / (k - 1))
+        np.fill_diagonal(Pi, self.STAY)
+        mu = np.array(t.mu)
+        c = Pi.T @ mu
+        xs = [np.array(m[0]) for m in t.models]
+        Ps = [self._full(m[1]) for m in t.models]
+        out, like = [], []
+        for j, (F, Q) in enumerate(models):
+            w = Pi[:, j] * mu / c[j]
+            x0 = sum(w[i] * xs[i] for i in range(k))
+            P0 = sum(w[i] * (Ps[i] + np.outer(xs[i] - x0, xs[i] - x0)) for i in range(k))
+            xn, Pn, lj = self._kf(F @ x0, F @ P0 @ F.T + Q, np.array([x, y]), np.array([[R[0], R[1]], [R[1], R[2]]]))
+            out.append((xn, Pn))
+            like.append(lj)
+        mu = c * np.array(like)
+        mu /= mu.sum()
+        X = sum(mu[j] * out[j][0] for j in range(k))
+        P = sum(mu[j] * (out[j][1] + np.outer(out[j][0] - X, out[j][0] - X)) for j in range(k))
+        t.mu = list(mu)
+        t.models = [(tuple(xn), tuple(Pn[np.triu_indices(4)])) for xn, Pn in out]
+        t.x, t.P = tuple(X), (P[0, 0], P[0, 1], P[1, 1])
+
+
+def test_the_closed_form_kalman_algebra_matches_the_matrix_forms(loc):
+    """Some 500 touches (two crossing fingers, two parallel ones at SNR 50, held
+    presses with and without stacking): the kernel and the matrix-form
+    reference give the same updates and swipes, the numbers equal to round-off."""
+    film, L = loc
+    B = TouchLocator(model_for_film(film), "bayes")
+    rng = np.random.default_rng(15)
+    held, i0 = [], 0
+    for _ in range(6):
+        x0, y0 = rng.uniform(5, 95, 2)
+        a = film.split(np.full(30, x0), np.full(30, y0)) + rng.normal(0, 1 / 300, (30, 4))
+        r = L.locate(a, 1 / 300)
+        held += [(i0 + 500 * m, 0, float(r.x[m]), float(r.y[m]), (float(r.vxx[m]), float(r.vxy[m]),
+                                                                  float(r.vyy[m])), a[m]) for m in range(30)]
+        i0 += 30 * 500 + 4000
+    runs = [(_touches(loc, [lambda u: (15 + 70 * u, 20 + 60 * u), lambda u: (15 + 70 * u, 80 - 60 * u)], 80.0,
+                      seed=16), None),
+            (_touches(loc, [lambda u: (15 + 70 * u, 40.0), lambda u: (85 - 70 * u, 62.0)], 60.0, snr=50.0,
+                      seed=17), None),
+            (held, None), (held, B)]
+    n = 0
+    for touches, locator in runs:
+        got = []
+        for cls in (Tracker, _MatrixTracker):
+            tr, out = cls(TrackerConfig(), locator=locator), []
+            for i, f, x, y, cov, *rest in touches:
+                amps = rest[-1] if locator is not None else None
+                ups, sw = tr.update(i, RATE, x, y, cov, amps, (1 / 300,) * 4 if amps is not None else None)
+                out += ups + sw
+            got.append(out + tr.flush(RATE))
+        fast, ref = got
+        assert len(fast) == len(ref) and len(fast) > 0.5 * len(touches)
+        for a, b in zip(fast, ref):
+            assert type(a) is type(b)
+            for f, va in vars(a).items():
+                vb = getattr(b, f)
+                if isinstance(va, float):
+                    assert va == pytest.approx(vb, rel=1e-9, abs=1e-9), (f, a, b)
+                else:
+                    assert va == vb, (f, a, b)
+        n += len(touches)
+    assert n > 400

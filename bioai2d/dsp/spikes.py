@@ -233,12 +233,24 @@ def _correlations(x: np.ndarray, quiet: np.ndarray | None, L: int) -> tuple[np.n
     n = x.shape[0]
     if n < 2 * L:
         return None, None
-    m = np.ones(n) if quiet is None else quiet.astype(np.float64)
-    xm = x * m[:, None]
-    nfft = 1 << int(math.ceil(math.log2(2 * n)))
-    cxx = np.fft.irfft(np.abs(np.fft.rfft(xm, nfft, axis=0)) ** 2, nfft, axis=0)[:L]
-    cmm = np.fft.irfft(np.abs(np.fft.rfft(m, nfft)) ** 2, nfft)[:L]
-    cmm = np.maximum(np.rint(cmm), 1.0)  # pair counts (FFT round-off removed)
+    # lags < L of a linear correlation need an FFT of n + L - 1 points, not 2n;
+    # the channels go along the last axis (contiguous), which pocketfft does fastest
+    nfft = 1 << int(math.ceil(math.log2(n + L - 1)))
+    C = x.shape[1]
+    if quiet is None:
+        xm = x
+        rows = np.ascontiguousarray(x.T)
+    else:
+        m = quiet.astype(np.float64)
+        xm = x * m[:, None]
+        rows = np.vstack((xm.T, m))  # the mask's own correlation rides along: one FFT call
+    f = np.fft.rfft(rows, nfft)
+    c = np.fft.irfft(f.real * f.real + f.imag * f.imag, nfft)[:, :L]
+    cxx = c[:C].T
+    if quiet is None:
+        cmm = (n - np.arange(L)).astype(np.float64)  # pair counts of a full window
+    else:
+        cmm = np.maximum(np.rint(c[C]), 1.0)  # pair counts (FFT round-off removed)
     acov = cxx / cmm[:, None]
     var = acov[0]
     ok = var > 0
@@ -288,14 +300,14 @@ class NoiseModel:
         made positive definite), M = (T + ridge)^-1, b = tr(M T)."""
         got = self._mats.get(length)
         if got is None:
-            from scipy.linalg import toeplitz
+            from scipy.linalg import lapack
 
             if self.rho is None or self.rho.size < length:
                 rho = np.zeros(length)
                 rho[0] = 1.0  # unknown: white
             else:
                 rho = self.rho[:length]
-            T = toeplitz(rho)
+            T = rho[_toeplitz_index(length)]  # (scipy.linalg.toeplitz(rho), without its checks)
             eye = np.eye(length)
             # a median of estimated autocorrelations need not be positive
             # semi-definite (Cholesky is the cheap test); if not, clip its
@@ -305,8 +317,18 @@ class NoiseModel:
             except np.linalg.LinAlgError:
                 lam, V = np.linalg.eigh(T)
                 T = (V * np.maximum(lam, 1e-9)) @ V.T
-            M = np.linalg.inv(T + FIT_RIDGE * eye)
-            got = (M, T, float(np.trace(M @ T)))
+            # the inverse from a Cholesky factor: T + ridge is positive definite,
+            # and LAPACK's potrf/potri take a fifth of a general (LU) inverse's time
+            A = T + FIT_RIDGE * eye
+            c, info = lapack.dpotrf(A, lower=False, clean=True)
+            if info == 0:
+                M, info = lapack.dpotri(c, lower=False)
+            if info == 0:
+                M = np.triu(M) + np.triu(M, 1).T  # (potri fills the upper triangle)
+            else:  # (cannot happen for a PSD T; kept as a guard)
+                M = np.linalg.inv(A)
+            # tr(M T) = sum_ij M_ij T_ji, without the product
+            got = (M, T, float(np.einsum("ij,ji->", M, T)))
             self._mats[length] = got
         return got
 
@@ -398,8 +420,29 @@ def _history_correlations(entries: list, L: int, channels: int) -> tuple[np.ndar
             rhos.append(rho)
         if corr is not None and corr.shape == (channels, channels):
             corrs.append(corr)
-    return (np.median(np.array(rhos), axis=0) if rhos else None,
-            np.median(np.array(corrs), axis=0) if corrs else None)
+    return (_median_rows(rhos) if rhos else None, _median_rows(corrs) if corrs else None)
+
+
+def _median_rows(arrays: list[np.ndarray]) -> np.ndarray:
+    """``np.median(np.array(arrays), axis=0)``, the same floats, without its overhead
+    (a sort of a handful of rows; NaN, which no estimate holds, would sort last)."""
+    a = np.sort(np.array(arrays), axis=0)
+    n = a.shape[0]
+    if n % 2:
+        return a[n // 2]
+    return (a[n // 2 - 1] + a[n // 2]) / 2.0
+
+
+def _toeplitz_index(length: int) -> np.ndarray:
+    """|i - j| for a ``length`` x ``length`` Toeplitz matrix (T = rho[index])."""
+    got = _TOEPLITZ_INDEX.get(length)
+    if got is None:
+        r = np.arange(length)
+        got = _TOEPLITZ_INDEX[length] = np.abs(r[:, None] - r[None, :])
+    return got
+
+
+_TOEPLITZ_INDEX: dict[int, np.ndarray] = {}
 
 
 class SpikeDetector:
@@ -692,23 +735,27 @@ class SpikeDetector:
 
     def _fit(self, op: _OpenPulse) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
         """Matched-filter amplitudes of a closed pulse (see the module docstring)."""
-        peak = np.asarray(op.peak_values, dtype=np.float64)
-        ch_sigma = np.maximum(np.asarray(op.sigma_ch, dtype=np.float64), _TINY_SIGMA)
-        fallback = (op.peak_values, tuple(ch_sigma.tolist()), _snr(peak, ch_sigma), 0.0)
+        # (this runs once per pulse: a few numpy calls fewer each is what is left to gain)
+        ch_sigma = np.maximum(np.array(op.sigma_ch, dtype=np.float64), _TINY_SIGMA)
+
+        def fallback():
+            return (op.peak_values, tuple(ch_sigma.tolist()),
+                    _snr(np.array(op.peak_values, dtype=np.float64), ch_sigma), 0.0)
+
         if op.win is None or op.noise is None or op.win.shape[0] != self.config.fit_length:
-            return fallback  # (a predecessor with another window: its open pulse keeps the peak)
+            return fallback()  # (a predecessor with another window: its open pulse keeps the peak)
         # the part of the window that exists (cut short at the end of a stream)
         L = min(op.win.shape[0], max(0, op.filled - op.win_start))
         j0 = self.config.fit_pre
         if L <= j0:
-            return fallback
-        w = np.ascontiguousarray(op.win[:L])
+            return fallback()
+        w = op.win if L == op.win.shape[0] else np.ascontiguousarray(op.win[:L])
         s = w[:, 0].copy()
         for k in range(1, w.shape[1]):
             s += w[:, k]
-        s_peak = s[j0]
+        s_peak = float(s[j0])
         if s_peak == 0.0:
-            return fallback
+            return fallback()
         if L == op.win.shape[0]:
             M, T, b = op.noise.matrices(L)
         else:  # rare: a truncated window, its own (uncached) matrices
@@ -716,30 +763,33 @@ class SpikeDetector:
         _, C_rows, C_total = op.noise._channel_cov()
         sM = M @ s
         den_raw = float(s @ sM)
-        num = w.T @ sM - b * C_rows
+        wsM = sM @ w  # = w' M s
+        num = wsM - b * C_rows
         den = den_raw - b * C_total
         # at very low SNR the noise correction could swamp the template: keep it uncorrected
         if not den > 0.25 * den_raw:
-            num, den = w.T @ sM, den_raw
+            num, den = wsM, den_raw
         if not (den > 0 and math.isfinite(den)):
-            return fallback
-        fit = s_peak * num / den
+            return fallback()
+        fit = num * (s_peak / den)
+        # the template scaled to 1 at the peak, p = s / s_peak, and q = M p = (M s) / s_peak
         p = s / s_peak
-        q = M @ p
-        gain = math.sqrt(max(float(q @ T @ q), 0.0)) / abs(float(p @ q))
+        q = sM / s_peak
+        gain = math.sqrt(max(float(q @ (T @ q)), 0.0)) / abs(den_raw / (s_peak * s_peak))
         if not (gain > 0 and math.isfinite(gain)):
-            return fallback
+            return fallback()
         fit_noise = ch_sigma * gain
         # Is the window one pulse? Then each channel is its share of one shape
         # and the residual is noise: r' M r ~ sigma_k^2 tr(M T) per channel. Two
         # pulses from different places (two fingers within a few ms) have
         # different splits, and their residual stands out.
         resid = w - p[:, None] * fit[None, :]  # np.outer(p, fit), without its wrapper
-        rM = M @ resid
-        misfit = float(np.sum(np.einsum("tk,tk->k", resid, rM) / (ch_sigma * ch_sigma))) / (b * w.shape[1])
-        if not (np.all(np.isfinite(fit)) and np.all(np.isfinite(fit_noise)) and math.isfinite(misfit)):
-            return fallback
-        return tuple(fit.tolist()), tuple(fit_noise.tolist()), _snr(fit, fit_noise), min(misfit, 1e300)
+        rMr = np.add.reduce(resid * (M @ resid), axis=0)  # r_k' M r_k per channel
+        misfit = float(np.add.reduce(rMr / (ch_sigma * ch_sigma))) / (b * w.shape[1])
+        fit_l, noise_l = fit.tolist(), fit_noise.tolist()
+        if not (math.isfinite(misfit) and all(map(math.isfinite, fit_l)) and all(map(math.isfinite, noise_l))):
+            return fallback()
+        return tuple(fit_l), tuple(noise_l), _snr(fit, fit_noise), min(misfit, 1e300)
 
     def flush(self) -> list[SpikeEvent]:
         """End of stream: the open pulse, if any, is complete now."""

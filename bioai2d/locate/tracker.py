@@ -64,9 +64,110 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from .speed import RateSpeed
+
+# ------------------------------------------------------------ kalman algebra
+# A touch costs a few dozen 2x2 / 4x4 operations; numpy's per-call overhead
+# (~1 us a call, ~150 calls a touch) was ~90 % of the tracker's time, so the
+# filters below are closed-form algebra on Python floats. A state is a 4-tuple
+# (x, y, vx, vy); a covariance the 10-tuple of its upper triangle, row by row:
+# (p00, p01, p02, p03, p11, p12, p13, p22, p23, p33). The results equal the
+# matrix forms to round-off (tests/test_tracker.py compares them).
+
+
+def _predict_cv(x, P, dt: float, q: float):
+    """Constant velocity: ``F x``, ``F P F^T + q Q1(dt)`` (white acceleration, q = accel^2)."""
+    x0, x1, x2, x3 = x
+    a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = P
+    b02 = a02 + dt * a22
+    b03 = a03 + dt * a23
+    b12 = a12 + dt * a23
+    b13 = a13 + dt * a33
+    dt2 = dt * dt
+    qd4 = q * (dt ** 4 / 4)
+    qd3 = q * (dt ** 3 / 2)
+    return ((x0 + dt * x2, x1 + dt * x3, x2, x3),
+            ((a00 + dt * a02) + dt * b02 + qd4, (a01 + dt * a12) + dt * b03, b02 + qd3, b03,
+             (a11 + dt * a13) + dt * b13 + qd4, b12, b13 + qd3,
+             a22 + q * dt2, a23, a33 + q * dt2))
+
+
+def _predict_held(x, P, dt: float, hold_q: float):
+    """Held: the position alone (a random walk of ``hold_q`` mm^2/s), the velocity pinned to 0."""
+    a00, a01, _, _, a11 = P[:5]
+    hq = hold_q * dt
+    return (x[0], x[1], 0.0, 0.0), (a00 + hq, a01, 0.0, 0.0, a11 + hq, 0.0, 0.0, 1e-6, 0.0, 1e-6)
+
+
+def _kf_update(x, P, z0: float, z1: float, r00: float, r01: float, r11: float):
+    """A position measurement (z0, z1) of covariance R: the updated (x, P) and the
+    innovation's likelihood ``exp(-d^2/2) / sqrt(det S)`` (0 if S is not positive)."""
+    p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = P
+    s00, s01, s11 = p00 + r00, p01 + r01, p11 + r11
+    det = s00 * s11 - s01 * s01
+    n0, n1 = z0 - x[0], z1 - x[1]
+    if not det > 0:
+        # (a covariance cannot give this; kept like the matrix form: no likelihood)
+        return x, P, 0.0
+    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+    d2 = n0 * (i00 * n0 + i01 * n1) + n1 * (i01 * n0 + i11 * n1)
+    like = math.exp(-0.5 * d2) / math.sqrt(max(det, 1e-300))
+    # K = P[:, :2] S^-1 (rows: x, y, vx, vy)
+    k00, k01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
+    k10, k11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
+    k20, k21 = p02 * i00 + p12 * i01, p02 * i01 + p12 * i11
+    k30, k31 = p03 * i00 + p13 * i01, p03 * i01 + p13 * i11
+    xn = (x[0] + (k00 * n0 + k01 * n1), x[1] + (k10 * n0 + k11 * n1),
+          x[2] + (k20 * n0 + k21 * n1), x[3] + (k30 * n0 + k31 * n1))
+    # P - K P[:2, :]
+    Pn = (p00 - (k00 * p00 + k01 * p01), p01 - (k00 * p01 + k01 * p11), p02 - (k00 * p02 + k01 * p12),
+          p03 - (k00 * p03 + k01 * p13), p11 - (k10 * p01 + k11 * p11), p12 - (k10 * p02 + k11 * p12),
+          p13 - (k10 * p03 + k11 * p13), p22 - (k20 * p02 + k21 * p12), p23 - (k20 * p03 + k21 * p13),
+          p33 - (k30 * p03 + k31 * p13))
+    return xn, Pn, like
+
+
+def _mix(ws, models):
+    """``sum w_i x_i`` and ``sum w_i (P_i + d_i d_i^T)``, ``d_i = x_i - x``: a mixture's mean and covariance."""
+    m0 = m1 = m2 = m3 = 0.0
+    for w, (x, _) in zip(ws, models):
+        m0 += w * x[0]
+        m1 += w * x[1]
+        m2 += w * x[2]
+        m3 += w * x[3]
+    c00 = c01 = c02 = c03 = c11 = c12 = c13 = c22 = c23 = c33 = 0.0
+    for w, (x, P) in zip(ws, models):
+        d0, d1, d2, d3 = x[0] - m0, x[1] - m1, x[2] - m2, x[3] - m3
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = P
+        c00 += w * (p00 + d0 * d0)
+        c01 += w * (p01 + d0 * d1)
+        c02 += w * (p02 + d0 * d2)
+        c03 += w * (p03 + d0 * d3)
+        c11 += w * (p11 + d1 * d1)
+        c12 += w * (p12 + d1 * d2)
+        c13 += w * (p13 + d1 * d3)
+        c22 += w * (p22 + d2 * d2)
+        c23 += w * (p23 + d2 * d3)
+        c33 += w * (p33 + d3 * d3)
+    return (m0, m1, m2, m3), (c00, c01, c02, c03, c11, c12, c13, c22, c23, c33)
+
+
+def _combine(ws, models):
+    """:func:`_mix`'s mean, and of its covariance the position block alone
+    (p00, p01, p11): all a track reports."""
+    m0 = m1 = m2 = m3 = 0.0
+    for w, (x, _) in zip(ws, models):
+        m0 += w * x[0]
+        m1 += w * x[1]
+        m2 += w * x[2]
+        m3 += w * x[3]
+    c00 = c01 = c11 = 0.0
+    for w, (x, P) in zip(ws, models):
+        d0, d1 = x[0] - m0, x[1] - m1
+        c00 += w * (P[0] + d0 * d0)
+        c01 += w * (P[1] + d0 * d1)
+        c11 += w * (P[4] + d1 * d1)
+    return (m0, m1, m2, m3), (c00, c01, c11)
 
 
 @dataclass(frozen=True)
@@ -88,8 +189,8 @@ class TrackerConfig:
 
 @dataclass
 class Track:
-    x: np.ndarray  # (4,) x, y, vx, vy
-    P: np.ndarray  # (4, 4)
+    x: tuple  # x, y, vx, vy (the IMM's combination: what is reported)
+    P: tuple  # its position covariance (pxx, pxy, pyy)
     last: int  # sample index of its last touch
     first: int
     n: int = 1
@@ -97,10 +198,10 @@ class Track:
     times: list[int] = field(default_factory=list)  # recent touch indices (rate)
     anchor: tuple[float, float, int] | None = None  # swipe start: x, y, index
     last_swipe: str = ""
-    # the models of the IMM (see Tracker._predict): moving, (smooth,) held, and
+    # the models of the IMM (see Tracker._imm): moving, (smooth,) held, and
     # their probabilities; x, P above are their combination (what is reported)
     models: list = field(default_factory=list)  # [(x, P) moving, ((x, P) smooth,) (x, P) held]
-    mu: np.ndarray = field(default_factory=lambda: np.array([0.5, 0.5]))
+    mu: list = field(default_factory=lambda: [0.5, 0.5])
     # a plain constant-velocity filter beside it, for the assignment (a held
     # model mixed in would weaken the velocity that carries fingers through a crossing)
     cv: tuple = ()
@@ -169,67 +270,70 @@ class Tracker:
     #: poor for the IMM to tell; the amplitudes are not)
     STACK_STILL = 12
 
-    def _models(self, dt: float):
-        """(F, Q) of the moving (constant velocity, white acceleration ``accel``),
-        the smooth (the same with ``smooth_accel``; if > 0) and the held (position
-        only, slow random walk; velocity pinned to 0) models."""
-        F = np.eye(4)
-        F[0, 2] = F[1, 3] = dt
-        dt2, dt3, dt4 = dt * dt, dt ** 3, dt ** 4
-        Q1 = np.array([[dt4 / 4, 0, dt3 / 2, 0], [0, dt4 / 4, 0, dt3 / 2],
-                       [dt3 / 2, 0, dt2, 0], [0, dt3 / 2, 0, dt2]])
-        Fh = np.diag([1.0, 1.0, 0.0, 0.0])
-        Qh = np.diag([self.HOLD_Q * dt, self.HOLD_Q * dt, 1e-6, 1e-6])
-        out = [(F, self.config.accel ** 2 * Q1)]
-        if self.config.smooth_accel > 0:
-            out.append((F, self.config.smooth_accel ** 2 * Q1))
-        out.append((Fh, Qh))
-        return out
+    def _cv(self, t: Track, dt: float, x: float, y: float, R) -> None:
+        """The plain constant-velocity filter's step (predict ``dt`` ahead, update)."""
+        xp, Pp = _predict_cv(t.cv[0], t.cv[1], dt, self.config.accel ** 2)
+        xn, Pn, _ = _kf_update(xp, Pp, x, y, R[0], R[1], R[2])
+        t.cv = (xn, Pn)
 
-    def _transitions(self, k: int) -> np.ndarray:
-        """Per-touch model transitions: stay with STAY, else to any other alike."""
-        Pi = np.full((k, k), (1 - self.STAY) / (k - 1))
-        np.fill_diagonal(Pi, self.STAY)
-        return Pi
-
-    def _predict(self, t: Track, index: int, rate: float):
-        """The IMM's mixing and prediction: per model (x, P), the predicted model
-        probabilities c, and their combination (x, P) for gating."""
-        dt = max(index - t.last, 0) / rate
-        models = self._models(dt)
-        k = len(models)
-        Pi = self._transitions(k)
-        c = Pi.T @ t.mu  # c_j = sum_i Pi_ij mu_i
-        preds = []
-        for j, (F, Q) in enumerate(models):
-            w = Pi[:, j] * t.mu / max(c[j], 1e-300)  # mu_{i|j}
-            x0 = sum(w[i] * t.models[i][0] for i in range(k))
-            P0 = sum(w[i] * (t.models[i][1] + np.outer(t.models[i][0] - x0, t.models[i][0] - x0)) for i in range(k))
-            preds.append((F @ x0, F @ P0 @ F.T + Q))
-        xp = sum(c[j] * preds[j][0] for j in range(k))
-        Pp = sum(c[j] * (preds[j][1] + np.outer(preds[j][0] - xp, preds[j][0] - xp)) for j in range(k))
-        return preds, c, xp, Pp
-
-    def _update(self, t: Track, z: np.ndarray, R: np.ndarray, preds, c) -> None:
-        like = np.zeros(len(preds))
+    def _imm(self, t: Track, dt: float, z0: float, z1: float, R) -> None:
+        """One IMM step of a track: mix the models (transitions: stay with STAY,
+        else to any other alike), predict each (moving: constant velocity at
+        ``accel``; smooth: the same at ``smooth_accel``, if > 0; held: the
+        position alone), update each with the touch, then reweigh the models
+        by their innovations' likelihoods and combine them."""
+        cfg = self.config
+        r00, r01, r11 = R
+        mu = t.mu
+        k = len(mu)
+        move = (1 - self.STAY) / (k - 1)
+        stay = self.STAY
+        # c_j = sum_i Pi_ij mu_i: the predicted model probabilities
+        c = []
+        for j in range(k):
+            cj = 0.0
+            for i in range(k):
+                cj += (stay if i == j else move) * mu[i]
+            c.append(cj)
+        like = []
         models = []
-        for j, (xp, Pp) in enumerate(preds):
-            S = Pp[:2, :2] + R
-            nu = z - xp[:2]
-            Si = np.linalg.inv(S)
-            det = float(np.linalg.det(S))
-            like[j] = math.exp(-0.5 * float(nu @ Si @ nu)) / math.sqrt(max(det, 1e-300)) if det > 0 else 0.0
-            K = Pp[:, :2] @ Si
-            x = xp + K @ nu
-            P = Pp - K @ Pp[:2, :]
-            models.append((x, 0.5 * (P + P.T)))
-        mu = c * like
-        tot = float(mu.sum())
-        t.mu = mu / tot if tot > 0 and math.isfinite(tot) else c
+        for j in range(k):
+            cj = max(c[j], 1e-300)
+            ws = [(stay if i == j else move) * mu[i] / cj for i in range(k)]  # mu_{i|j}
+            x0, P0 = _mix(ws, t.models)
+            if j == k - 1:
+                xp, Pp = _predict_held(x0, P0, dt, self.HOLD_Q)
+            else:
+                q = cfg.accel ** 2 if j == 0 else cfg.smooth_accel ** 2
+                xp, Pp = _predict_cv(x0, P0, dt, q)
+            xn, Pn, lj = _kf_update(xp, Pp, z0, z1, r00, r01, r11)
+            models.append((xn, Pn))
+            like.append(lj)
+        w = [cj * lj for cj, lj in zip(c, like)]
+        tot = 0.0
+        for v in w:
+            tot += v
+        t.mu = [v / tot for v in w] if tot > 0 and math.isfinite(tot) else c
         t.models = models
-        t.x = sum(t.mu[j] * models[j][0] for j in range(len(models)))
-        t.P = sum(t.mu[j] * (models[j][1] + np.outer(models[j][0] - t.x, models[j][0] - t.x))
-                  for j in range(len(models)))
+        t.x, t.P = _combine(t.mu, models)
+
+    def _gate(self, t: Track, dt: float, x: float, y: float, R) -> float | None:
+        """A touch against a track's constant-velocity prediction ``dt`` ahead: its
+        cost ``d^2 + ln det S``, or None outside the gate (``d^2 >= gate``). Only
+        the prediction's position part is needed (the chosen track's whole one follows)."""
+        (a0, a1, a2, a3), (p00, p01, p02, p03, p11, p12, p13, p22, p23, p33) = t.cv
+        qd4 = self.config.accel ** 2 * (dt ** 4 / 4)
+        s00 = (p00 + dt * p02) + dt * (p02 + dt * p22) + qd4 + R[0]
+        s01 = (p01 + dt * p12) + dt * (p03 + dt * p23) + R[1]
+        s11 = (p11 + dt * p13) + dt * (p13 + dt * p33) + qd4 + R[2]
+        det = s00 * s11 - s01 * s01
+        if not det > 0:
+            return None
+        n0, n1 = x - (a0 + dt * a2), y - (a1 + dt * a3)
+        d2 = (s11 * n0 * n0 - 2.0 * s01 * n0 * n1 + s00 * n1 * n1) / det
+        if not d2 < self.config.gate:
+            return None
+        return d2 + math.log(det)
 
     def _ended(self, t: Track, rate: float) -> TrackUpdate:
         gap = int(math.ceil(self.config.gap * rate))
@@ -237,8 +341,7 @@ class Tracker:
 
     def _report(self, t: Track, index: int, rate: float, ended: bool = False) -> TrackUpdate:
         # position: the IMM's; velocity: the moving model's (held, the finger is still)
-        v = t.cv[0][2:] if t.mu[-1] <= 0.5 else np.zeros(2)
-        vx, vy = float(v[0]), float(v[1])
+        vx, vy = (t.cv[0][2], t.cv[0][3]) if t.mu[-1] <= 0.5 else (0.0, 0.0)
         speed = math.hypot(vx, vy)
         rate_hz = 0.0
         rate_speed = 0.0
@@ -246,8 +349,8 @@ class Tracker:
             rate_hz = (len(t.times) - 1) * rate / (t.times[-1] - t.times[0])
             if self.speed_model is not None:
                 rate_speed = self.speed_model.speed(rate_hz, hint=speed)
-        px, py = float(t.x[0]), float(t.x[1])
-        sigma = math.sqrt(max(float(t.P[0, 0] + t.P[1, 1]), 0.0) / 2)
+        px, py = t.x[0], t.x[1]
+        sigma = math.sqrt(max(t.P[0] + t.P[2], 0.0) / 2)
         held = bool(t.mu[-1] > 0.5)
         if t.stack is not None and t.stack[3] is not None and (t.stack[2] >= self.STACK_STILL
                                                                or (held and t.stack[2] >= 2)):
@@ -276,7 +379,8 @@ class Tracker:
         sign = 1.0 if tot > 0 else -1.0
         return [v * sign for v in a], [v * v for v in s]
 
-    def _stack_match(self, index: int, rate: float, amps, noise, z, R):
+    def _stack_match(self, amps, noise) -> Track | None:
+        """The track whose held stack a touch's pulse fits best (within ``stack_gate``), or None."""
         p = self._pulse(amps, noise)
         if p is None:
             return None
@@ -288,12 +392,7 @@ class Tracker:
             c2 = self._stack_chi2(t, a, s2) / (1.0 + 1.0 / t.stack[2])
             if c2 <= best:
                 got, best = t, c2
-        if got is None:
-            return None
-        F, Q = self._models(max(index - got.last, 0) / rate)[0]
-        xc = F @ got.cv[0]
-        Pc = F @ got.cv[1] @ F.T + Q
-        return got, (xc, Pc, Pc[:2, :2] + R, z - xc[:2])
+        return got
 
     def _stack_chi2(self, t: Track, a, s2) -> float:
         """Does a pulse's split fit a track's stack? chi^2 (3 dof) of its sign-aligned
@@ -308,14 +407,14 @@ class Tracker:
         A = sum(wk * ak * fk for wk, ak, fk in zip(w, a, f)) / max(sum(wk * fk * fk for wk, fk in zip(w, f)), 1e-300)
         return sum(wk * (ak - A * fk) ** 2 for wk, ak, fk in zip(w, a, f))
 
-    def _stack(self, t: Track, amps, noise, z: np.ndarray, R: np.ndarray) -> None:
+    def _stack(self, t: Track, amps, noise, z, R) -> None:
         """Add a touch's pulse to its held track's stack (or start one); locate the sum."""
         p = self._pulse(amps, noise) if self.locator is not None else None
         if p is None:
             t.stack = None
             return
         a, s2 = p
-        fresh = (a, s2, 1, (float(z[0]), float(z[1]), (R[0, 0], R[0, 1], R[1, 1])))
+        fresh = (a, s2, 1, (z[0], z[1], R))
         if t.stack is None or t.stack[3] is None:
             t.stack = fresh
             return
@@ -340,12 +439,14 @@ class Tracker:
         if not (math.isfinite(x) and math.isfinite(y) and rate > 0):
             st.dropped += 1
             return updates, swipes
-        R = np.array([[cov[0], cov[1]], [cov[1], cov[2]]], dtype=float)
-        if not np.all(np.isfinite(R)):
+        c0, c1, c2 = float(cov[0]), float(cov[1]), float(cov[2])
+        if not (math.isfinite(c0) and math.isfinite(c1) and math.isfinite(c2)):
             st.dropped += 1
             return updates, swipes
         floor = cfg.min_sigma ** 2
-        R = R + np.eye(2) * floor
+        r00, r01, r11 = c0 + floor, c1, c2 + floor
+        R = (r00, r01, r11)
+        x, y = float(x), float(y)
         gap = int(math.ceil(cfg.gap * rate))
         # tracks whose quiet gap expired before this touch are over
         alive = []
@@ -357,34 +458,21 @@ class Tracker:
                 alive.append(t)
         st.tracks = alive
         st.last_index = index
-        z = np.array([x, y])
-        best, best_cost, best_pred = None, math.inf, None
+        best, best_cost = None, math.inf
         for t in st.tracks:
-            F, Q = self._models(max(index - t.last, 0) / rate)[0]
-            xc = F @ t.cv[0]
-            Pc = F @ t.cv[1] @ F.T + Q
-            S = Pc[:2, :2] + R
-            det = float(np.linalg.det(S))
-            if not det > 0:
+            cost = self._gate(t, max(index - t.last, 0) / rate, x, y, R)
+            if cost is None:
                 continue
-            nu = z - xc[:2]
-            d2 = float(nu @ np.linalg.solve(S, nu))
-            if d2 >= cfg.gate:
-                continue
-            cost = d2 + math.log(det)
             # a confirmed track beats a tentative one of similar fit (ids stay on real fingers)
             if t.id == 0:
                 cost += 2.0
             if cost < best_cost:
-                best, best_cost, best_pred = t, cost, (xc, Pc, S, nu)
+                best, best_cost = t, cost
         if best is None and self.locator is not None and amplitudes is not None and noise is not None:
             # outside every position gate, but the split of a held press's stack
             # (at the rim and in the corners a single touch's Gaussian is a poor
             # summary of where it is; its amplitudes are not)
-            best = self._stack_match(index, rate, amplitudes, noise, z, R)
-            if best is not None:
-                best_pred = best[1]
-                best = best[0]
+            best = self._stack_match(amplitudes, noise)
         if best is None:
             if len(st.tracks) >= cfg.max_tracks:
                 # drop the stalest tentative track, or ignore the touch
@@ -393,31 +481,26 @@ class Tracker:
                     st.dropped += 1
                     return updates, swipes
                 st.tracks.remove(min(tent, key=lambda t: t.last))
-            P = np.zeros((4, 4))
-            P[:2, :2] = R
-            P[2, 2] = P[3, 3] = cfg.speed0 ** 2
-            x0 = np.array([x, y, 0.0, 0.0])
-            Ph = P.copy()
-            Ph[2, 2] = Ph[3, 3] = 1e-6
-            moving = [(x0.copy(), P.copy()) for _ in range(2 if cfg.smooth_accel > 0 else 1)]
+            v0 = cfg.speed0 ** 2
+            x0 = (x, y, 0.0, 0.0)
+            P = (r00, r01, 0.0, 0.0, r11, 0.0, 0.0, v0, 0.0, v0)
+            Ph = (r00, r01, 0.0, 0.0, r11, 0.0, 0.0, 1e-6, 0.0, 1e-6)
+            moving = [(x0, P)] * (2 if cfg.smooth_accel > 0 else 1)
             k = len(moving) + 1
-            t = Track(x=x0, P=P, last=index, first=index, times=[index], models=moving + [(x0.copy(), Ph)],
-                      mu=np.full(k, 1.0 / k), cv=(x0.copy(), P.copy()))
+            t = Track(x=x0, P=R, last=index, first=index, times=[index], models=moving + [(x0, Ph)],
+                      mu=[1.0 / k] * k, cv=(x0, P))
             st.tracks.append(t)
             if self.locator is not None:
-                self._stack(t, amplitudes, noise, z, R)
+                self._stack(t, amplitudes, noise, (x, y), R)
             st.started += 1
             self._maybe_confirm(t, index, rate, updates, swipes)
             return updates, swipes
         t = best
-        xc, Pc, S, nu = best_pred
-        K = Pc[:, :2] @ np.linalg.inv(S)
-        Pn = Pc - K @ Pc[:2, :]
-        t.cv = (xc + K @ nu, 0.5 * (Pn + Pn.T))
-        preds, c, _, _ = self._predict(t, index, rate)
-        self._update(t, z, R, preds, c)
+        dt = max(index - t.last, 0) / rate
+        self._cv(t, dt, x, y, R)
+        self._imm(t, dt, x, y, R)
         if self.locator is not None:
-            self._stack(t, amplitudes, noise, z, R)
+            self._stack(t, amplitudes, noise, (x, y), R)
         t.last = index
         t.n += 1
         t.times.append(index)
@@ -432,7 +515,7 @@ class Tracker:
             t.id = st.next_id
             st.next_id += 1
             st.confirmed += 1
-            t.anchor = (float(t.x[0]), float(t.x[1]), index)
+            t.anchor = (t.x[0], t.x[1], index)
         if t.id:
             updates.append(self._report(t, index, rate))
             sw = self._swipe(t, index, rate)
@@ -444,7 +527,7 @@ class Tracker:
         if t.anchor is None:
             return None
         ax, ay, ai = t.anchor
-        dx, dy = float(t.x[0]) - ax, float(t.x[1]) - ay
+        dx, dy = t.x[0] - ax, t.x[1] - ay
         dist = math.hypot(dx, dy)
         if dist < cfg.swipe_distance or index <= ai:
             return None
@@ -455,9 +538,9 @@ class Tracker:
             direction = "up" if dy > 0 else "down"
         else:
             # a diagonal: no swipe, start measuring afresh from here
-            t.anchor = (float(t.x[0]), float(t.x[1]), index)
+            t.anchor = (t.x[0], t.x[1], index)
             return None
-        t.anchor = (float(t.x[0]), float(t.x[1]), index)
+        t.anchor = (t.x[0], t.x[1], index)
         if speed < cfg.swipe_speed or direction == t.last_swipe:
             return None
         t.last_swipe = direction
