@@ -29,14 +29,19 @@ Input: ``samples``, the bandpassed blocks (``filter.filtered``). The model
 file (``model``; default: the one shipped in the package, trained on
 simulated data) is loaded and checked in ``prepare()``: a missing, non-ONNX or
 wrongly shaped file fails the load with a clear message, and a reload to such
-a file fails and keeps the running model. ``offload``: detection, features
-and inference run in a worker thread, never on the event loop. Its only
+a file fails and keeps the running model. Features and inference (~1-2 ms a
+window) run in a worker thread, never on the event loop; the per-block
+bookkeeping (the front end's detector, the decimator, the episode windows:
+~10-30 us a block) runs on the loop, and a block hands work to the thread
+only when it finishes a window (two a second while someone touches the pad),
+not on every block: a hand-off costs more than a quiet block's work. Its only
 outputs are ``gesture`` and ``emotion``, so the runtime's demand pruning runs
 it only while something consumes them.
 """
 
 from __future__ import annotations
 
+import asyncio
 import time
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -82,7 +87,9 @@ class Classifier(Transform):
     description: ClassVar[str] = "gesture (8) and emotion (3) of each touch episode: CWT features + ONNX model"
     inputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock}
     outputs: ClassVar[dict[str, type[Message]]] = {"gesture": Gesture, "emotion": Emotion}
-    offload: ClassVar[bool] = True
+    # Not offloaded as a whole: process() returns a coroutine that runs the
+    # features and the model in a worker thread when a block finishes a window.
+    offload: ClassVar[bool] = False
 
     class Params(StageParams):
         model: str | None = Field(None, description="ONNX model file (relative to the config); default: the packaged model, trained on simulated data")
@@ -145,12 +152,25 @@ class Classifier(Transform):
             self._start(float(msg.rate))
         elif msg.rate != self.seg.rate:
             raise InputError(f"{self.ctx.node}: sample rate changed from {self.seg.rate:g} to {msg.rate:g} Hz")
-        return self._verdicts(self.seg.step(msg.index, msg.data))
+        return self._dispatch(self.seg.step(msg.index, msg.data))
 
     def flush(self) -> Emitted:
-        return self._verdicts(self.seg.flush()) if self.seg is not None else []
+        return self._dispatch(self.seg.flush()) if self.seg is not None else []
 
-    def _verdicts(self, items: list) -> Emitted:
+    def _dispatch(self, items: list) -> Emitted:
+        """No window: the (empty) result at once, on the loop. Windows: a coroutine the runtime
+        awaits, which classifies them in a worker thread (the node takes its next block only
+        after it, so the verdicts keep their order)."""
+        if not items:
+            return []
+        if not any(isinstance(it, Window) for it in items):
+            return self._verdicts(items)
+        return self._in_thread(items)
+
+    async def _in_thread(self, items: list) -> Emitted:
+        return await asyncio.to_thread(self._verdicts, items)
+
+    def _verdicts(self, items: list) -> list[tuple[str, Message]]:
         out: list[tuple[str, Message]] = []
         m, fz, seg = self.model, self.featurizer, self.seg
         for it in items:

@@ -184,6 +184,32 @@ async def test_verdicts_do_not_depend_on_the_block_size(tmp_path):
     assert runs[0] and runs[0] == runs[1] == runs[2]
 
 
+async def test_only_blocks_that_finish_a_window_leave_the_event_loop(tmp_path):
+    """Features and inference run in a worker thread, never on the loop; the per-block front
+    end stays on the loop, so a block without a finished window costs no thread hand-off."""
+    import threading
+
+    from bioai2d.classify.episodes import Window
+
+    rt = Runtime(graph(tmp_path, scenario=scenario_text(duration=2.0, rest=1.5, n_labels=4)))
+    rt.build()
+    stage = rt.nodes["classifier"].stage
+    loop_thread = threading.get_ident()
+    calls, blocks = [], []
+    orig_verdicts, orig_process = stage._verdicts, stage.process
+    stage._verdicts = lambda items: calls.append((threading.get_ident(), any(isinstance(i, Window) for i in items))) \
+        or orig_verdicts(items)
+    stage.process = lambda *a: blocks.append(threading.get_ident()) or orig_process(*a)
+    await rt.run()
+    windows = [t for t, has_window in calls if has_window]
+    assert 0 < len(windows) <= stage.metrics()["windows"]  # (one call may classify two windows)
+    assert all(t != loop_thread for t in windows)  # the model never ran on the loop
+    assert all(t == loop_thread for t, has_window in calls if not has_window)  # an episode's end stays
+    assert set(blocks) == {loop_thread} and len(windows) < len(blocks) / 4
+    verdicts = [m for t, m in Collect.instances["sink"].got if t == "gesture"]
+    assert len(verdicts) == stage.metrics()["windows"]
+
+
 # ----------------------------------------------------------------- demand
 
 

@@ -128,6 +128,34 @@ def test_cwt_bank_matches_full_resolution_reference():
     assert np.linalg.norm(b.image(x) - ref) / np.linalg.norm(ref) < 0.08
 
 
+@pytest.mark.parametrize("cols", [64, 16, 40])
+def test_cwt_bank_is_the_documented_per_scale_computation(cols):
+    """The bank's fast path (gains pre-scaled, column maxima by halving) gives, to 1e-12, the
+    transform the shipped model was trained on, written out one scale at a time: the rfft's
+    band around f_c times the Gaussian, an L-point inverse FFT rescaled by L / n, |.|, and
+    the maximum over each column's L / cols points."""
+    rng = np.random.default_rng(11)
+    n, fs = 2000, 2000.0
+    x = rng.normal(0, 1e-4, n)
+    x[700:720] += 3e-3 * np.hanning(20)
+    b = MorletBank(n, fs, cols=cols)
+    X = np.fft.rfft(x)
+    df, nb = fs / n, n // 2 + 1
+    sigma = b.freqs / b.cycles
+    ref = np.empty((b.freqs.size, cols))
+    for r, fc in enumerate(b.freqs):
+        L = cols
+        while L < np.ceil(b.oversample * 8 * sigma[r] / df) and L < n:
+            L *= 2
+        k = int(round(fc / df)) - L // 2 + np.arange(L)
+        g = 2.0 * np.exp(-0.5 * ((k * df - fc) / sigma[r]) ** 2) * ((k >= 0) & (k < nb))
+        env = np.fft.ifft(X[np.clip(k, 0, nb - 1)] * g) * (L / n)
+        ref[r] = np.abs(env).reshape(cols, L // cols).max(axis=-1)
+    got = b.image(x)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=0)
+    assert {g.L // cols for g in b.groups} & {2, 4, 8, 16}  # the halving path ran
+
+
 def test_cwt_refuses_a_band_above_nyquist():
     with pytest.raises(ConfigError, match="Nyquist"):
         MorletBank(2000, 1000.0, fmax=600.0)
@@ -379,3 +407,66 @@ def test_context_limits_old_evidence_but_keeps_the_whole_current_episode():
     # the first episode's windows end at 1.0 .. 4.5 s: at 7.0 s those ending >= 4.0 s remain (2),
     # at 7.5 s one, then none
     assert counts == [3, 3, 3, 4] and p.argmax() == JOINT.index("stroke/negative")
+
+
+# ----------------------------------------------------------------- front end
+
+
+def _filtered_demo(seconds):
+    from bioai2d.dsp.bandpass import BandpassFilter
+    from bioai2d.sensor.demo_recording import generate
+
+    rec = generate(duration=seconds, seed=3)
+    return BandpassFilter(rec.rate).process(rec.samples), rec.rate
+
+
+def _front_end(rate, detector=None):
+    from bioai2d.classify.frontend import EpisodeFrontEnd
+    from bioai2d.dsp.ratio import RatioMap
+    from bioai2d.sensor.film import film_for_profile
+    from bioai2d.sensor.profile import default_profile
+
+    settings_ = {"floor": 2e-05, "refractory_ms": 5.0, "threshold": 5.0}  # the shipped model's
+    fe = EpisodeFrontEnd(rate, EpisodeConfig(), settings_, RatioMap.from_film(film_for_profile(default_profile())))
+    if detector is not None:
+        fe.detector = detector(fe.detector.config)
+    return fe
+
+
+def test_front_end_detector_skips_the_fit_and_finds_the_same_pulses_and_windows(monkeypatch):
+    """The front end's PeakDetector leaves out the matched-filter fit: the same spikes (index,
+    peak amplitudes, snr, noise) as the full detector, hence the same windows, and no noise
+    correlation or fit matrix is ever computed (this fails if the detector's internals that
+    PeakDetector overrides are renamed)."""
+    import bioai2d.dsp.spikes as spikes_mod
+
+    x, rate = _filtered_demo(6.0)
+    blocks = [(i, x[i:i + 730]) for i in range(0, x.shape[0], 730)]
+    full = _front_end(rate, detector=lambda cfg: spikes_mod.SpikeDetector(cfg, channels=4))
+    ref_spikes, ref_items = [], []
+    for i, b in blocks:
+        ev = full.detector.step(i, b)
+        ref_spikes += ev
+        ref_items += full._feed(ev) + full.segmenter.samples(i, b)
+    ref_items += full.flush()
+    assert ref_spikes and all(len(e.fit) == 4 for e in ref_spikes)  # the full detector did fit
+
+    def boom(*a, **k):
+        raise AssertionError("the front end computed a fit's noise matrices")
+
+    monkeypatch.setattr(spikes_mod.NoiseModel, "matrices", boom)
+    monkeypatch.setattr(spikes_mod._WindowCorr, "get", boom)
+    fe = _front_end(rate)
+    got_spikes, got_items = [], []
+    for i, b in blocks:
+        ev = fe.detector.step(i, b)
+        got_spikes += ev
+        got_items += fe._feed(ev) + fe.segmenter.samples(i, b)
+    got_items += fe.flush()
+    assert [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in got_spikes] == \
+        [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in ref_spikes]
+    assert fe.touches == full.touches > 0
+    assert key(got_items) == key(ref_items) and any(isinstance(w, Window) for w in got_items)
+    for a, b in zip(got_items, ref_items):
+        if isinstance(a, Window):
+            assert np.array_equal(a.signal, b.signal) and np.array_equal(a.touches, b.touches)

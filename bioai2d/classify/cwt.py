@@ -80,7 +80,9 @@ class MorletBank:
             f = bins * df
             gain = 2.0 * np.exp(-0.5 * ((f - self.freqs[rows, None]) / sigma[rows, None]) ** 2)
             gain[(bins < 0) | (bins >= nb)] = 0.0
-            self.groups.append(_Group(rows, np.clip(bins, 0, nb - 1), gain, L))
+            # the ifft's 1/L normalisation is for L points; the band came from n: rescale
+            # (folded into the gain here rather than applied to every envelope)
+            self.groups.append(_Group(rows, np.clip(bins, 0, nb - 1), gain * (L / self.n), L))
 
     def image(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -89,11 +91,21 @@ class MorletBank:
         X = np.fft.rfft(x)
         out = np.empty((self.freqs.size, self.cols))
         for g in self.groups:
-            # the ifft's 1/L normalisation is for L points; the band came from n: rescale
-            env = np.fft.ifft(X[g.bins] * g.gain, axis=-1) * (g.L / self.n)
-            mag = np.abs(env)
-            out[g.rows] = mag.reshape(g.rows.size, self.cols, g.L // self.cols).max(axis=-1)
+            mag = np.abs(np.fft.ifft(X[g.bins] * g.gain, axis=-1))
+            out[g.rows] = _column_max(mag.reshape(g.rows.size, self.cols, g.L // self.cols))
         return out
+
+
+def _column_max(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=-1)``, the same values: for a short last axis numpy's reduction costs
+    more per element than halving it with whole-array maxima (measured: 2x at 4-16)."""
+    k = a.shape[-1]
+    if k > 16 or k & (k - 1):
+        return a.max(axis=-1)
+    while k > 1:
+        k //= 2
+        a = np.maximum(a[..., :k], a[..., k:])
+    return a[..., 0]
 
 
 @lru_cache(maxsize=32)

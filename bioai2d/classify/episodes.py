@@ -125,6 +125,10 @@ class EpisodeState:
     episodes: int = 0
     windows: int = 0
     prev_last: int = -1  # the previous episode's last spike (-1: none yet)
+    # channel sums not yet decimated: [raw_index, raw_index + sum of their lengths)
+    raw: list[np.ndarray] = field(default_factory=list)
+    raw_index: int = 0
+    raw_n: int = 0
 
     def copy(self) -> "EpisodeState":
         return copy.deepcopy(self)
@@ -170,14 +174,22 @@ class EpisodeSegmenter:
             raise InputError(f"episodes: block at sample {index} before the end of the previous one ({st.next_index})")
         if x.shape[0] == 0:
             return []
-        good = np.abs(x) <= SANE_LIMIT
-        if not good.all():
-            x = np.where(good, x, 0.0)
+        if not np.abs(x).max() <= SANE_LIMIT:  # one reduction for the common case (NaN fails it too)
+            x = np.where(np.abs(x) <= SANE_LIMIT, x, 0.0)
         s = x[:, 0].copy()
         for c in range(1, x.shape[1]):  # left to right: the same sum whatever the block
             s += x[:, c]
-        j0, y = self.dec.step(index, s)
-        self._append(j0, y)
+        # The decimator runs when a window needs its signal (or once a window's worth has
+        # piled up), not on every block: its per-call overhead was most of a quiet block's
+        # cost, and its outputs do not depend on how its input is split (decimate.py).
+        if st.raw and index != st.raw_index + st.raw_n:
+            self._decimate()  # a gap: the decimator fills it with zeros
+        if not st.raw:
+            st.raw_index = index
+        st.raw.append(s)
+        st.raw_n += s.size
+        if st.raw_n >= self.window:
+            self._decimate()
         st.next_index = index + x.shape[0]
         # The frontier trails the *start* of this block: the spikes of this very
         # block come from the detector after it, whatever the block's length.
@@ -214,6 +226,17 @@ class EpisodeSegmenter:
         return out
 
     # ------------------------------------------------------------ internals
+    def _decimate(self) -> None:
+        """Run the pending channel sums through the decimator into the buffer."""
+        st = self.state
+        if not st.raw:
+            return
+        s = st.raw[0] if len(st.raw) == 1 else np.concatenate(st.raw)
+        index = st.raw_index
+        st.raw, st.raw_n = [], 0
+        j0, y = self.dec.step(index, s)
+        self._append(j0, y)
+
     def _append(self, j0: int, y: np.ndarray) -> None:
         st = self.state
         if st.buf.size == 0:
@@ -237,6 +260,7 @@ class EpisodeSegmenter:
 
     def _signal(self, start: int, end: int) -> np.ndarray:
         """Decimated sum for [start, end) (zeros where the buffer has nothing)."""
+        self._decimate()
         st, M = self.state, self.factor
         j0, n = start // M, (end - start) // M
         out = np.zeros(n)
