@@ -731,7 +731,11 @@ class PosteriorTables:
         self.inv_hx = (self.nx - 1) / W
         self.inv_hy = (self.ny - 1) / H
         X, Y = np.meshgrid(np.linspace(0, W, self.nx), np.linspace(0, H, self.ny), indexing="ij")
-        f, fx, fy = model.evaluate(X, Y)
+        # evaluated a few grid rows at a time: the model's temporaries for all
+        # ~160,000 nodes at once added ~130 MB to the daemon's peak RSS
+        f, fx, fy = (np.empty(X.shape + (4,)) for _ in range(3))
+        for i in range(0, self.nx, 16):
+            f[i : i + 16], fx[i : i + 16], fy[i : i + 16] = model.evaluate(X[i : i + 16], Y[i : i + 16])
         den = np.sum(f * f, -1)
         ixx = np.sum(fx * fx, -1) - np.sum(fx * f, -1) ** 2 / den
         iyy = np.sum(fy * fy, -1) - np.sum(fy * f, -1) ** 2 / den
