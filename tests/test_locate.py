@@ -355,3 +355,17 @@ def test_stage_counts_reasons_and_flags():
 def test_stage_refuses_a_missing_calibration(tmp_path):
     with pytest.raises(ConfigError, match="no such calibration"):
         _stage(calibration=str(tmp_path / "nope.json"))
+
+
+def test_bench_per_spike_speed_times_every_method_on_the_same_pulses():
+    from bioai2d.locate.bench import per_spike_speed
+    from bioai2d.locate.model import model_for_film
+    from bioai2d.sensor.film import film_for_profile
+    from bioai2d.sensor.profile import default_profile
+
+    film = film_for_profile(default_profile())
+    rows = per_spike_speed(model_for_film(film), film, [300.0, 1000.0], np.random.default_rng(1), n=20, passes=1)
+    assert [r["snr"] for r in rows] == [300.0, 1000.0]
+    for r in rows:  # figures, not verdicts: every method timed, finite and positive
+        assert all(0 < r[m] < 1e6 for m in ("ratio", "isoline", "ml", "bayes"))
+        assert r["ml/isoline"] == pytest.approx(r["ml"] / r["isoline"])

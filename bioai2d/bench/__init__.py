@@ -124,7 +124,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--grid", type=int, default=12, help="positions per axis")
     p.add_argument("--trials", type=int, default=200, help="pulses per position")
     p.add_argument("--png", default="locate_error.png", help="error map to write ('' for none)")
-    p.add_argument("--sections", default="uniform,nonuniform,combined,e2e")
+    p.add_argument("--sections", default="speed,uniform,nonuniform,combined,e2e",
+                   help="which parts to run (speed: us per spike of ratio/isoline/ml/bayes, interleaved)")
     p.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     if a.which == "locate":

@@ -65,6 +65,31 @@ def _us_per_spike(loc: TouchLocator, a: np.ndarray, sigma: float, n: int = 600) 
     return best * 1e6
 
 
+def per_spike_speed(model, film, snrs, rng, n: int = 600, passes: int = 9) -> list[dict[str, float]]:
+    """us per spike on the stage's one-pulse path for ratio, isoline, ml and bayes,
+    timed interleaved on the same pulses (best of ``passes``), so that their
+    ratios come from one run whatever else the machine is doing."""
+    X, Y = _positions(model.width, model.height, 12)
+    names = ("ratio", "isoline", "ml", "bayes")
+    locs = {m: TouchLocator(model, m, table=128) for m in names}
+    rows = []
+    for snr in snrs:
+        a = film.split(np.repeat(X, 5), np.repeat(Y, 5)) + rng.normal(0, 1 / snr, (X.size * 5, 4))
+        pulses = [tuple(r) for r in a[rng.permutation(a.shape[0])[:n]].tolist()]
+        best = dict.fromkeys(names, math.inf)
+        for m in names:  # warm the caches (the isoline cells, the posterior tables)
+            for r in pulses[:50]:
+                locs[m].locate_one(r, 1 / snr)
+        for _ in range(passes):
+            for m in names:
+                t0 = time.perf_counter()
+                for r in pulses:
+                    locs[m].locate_one(r, 1 / snr)
+                best[m] = min(best[m], (time.perf_counter() - t0) / len(pulses) * 1e6)
+        rows.append({"snr": snr, **best, "ml/isoline": best["ml"] / best["isoline"]})
+    return rows
+
+
 def evaluate(loc: TouchLocator, truth_film, crlb_model, snr: float, grid: int, trials: int,
              rng: np.random.Generator, timing: bool = True) -> dict[str, Any]:
     """One method at one SNR: the figures described in the module docstring."""
@@ -344,7 +369,7 @@ def _end_to_end(duration: float = 12.0, seed: int = 5) -> dict[str, Any]:
 
 def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128, 256), grid: int = 12,
                  trials: int = 200, png: str | Path | None = "locate_error.png", seed: int = 0,
-                 sections: str = "uniform,nonuniform,combined,e2e") -> dict[str, Any]:
+                 sections: str = "speed,uniform,nonuniform,combined,e2e") -> dict[str, Any]:
     from ..sensor.profile import default_profile, load_profile, DEFAULT_PROFILE_PATH
 
     rng = np.random.default_rng(seed)
@@ -362,6 +387,14 @@ def bench_locate(snrs=(30.0, 100.0, 300.0, 1000.0, 3000.0), tables=(32, 64, 128,
     methods += [("ml", "128", TouchLocator(model, "ml", table=128)),
                 ("bayes", "128", TouchLocator(model, "bayes", table=128))]
     maps = {}
+    if "speed" in want:
+        rows = per_spike_speed(model, film, [v for v in snrs if v >= 300] or list(snrs), rng)
+        results["speed"] = rows
+        print("per-spike speed, one-pulse path (us, best of 9 interleaved passes over 600 pulses):")
+        print("    SNR   ratio  isoline       ml    bayes  ml/isoline")
+        for r in rows:
+            print(f"  {r['snr']:5.0f}  {r['ratio']:6.1f}  {r['isoline']:7.1f}  {r['ml']:7.1f}  {r['bayes']:7.1f}"
+                  f"  {r['ml/isoline']:9.1f}x")
     if "uniform" in want:
         print(f"bench locate: uniform film ({prof.name} profile), {grid}x{grid} positions x {trials} pulses, "
               "SNR = sum of amplitudes / per-channel sigma")
