@@ -434,10 +434,9 @@ def _front_end(rate, detector=None):
 
 
 def test_front_end_detector_skips_the_fit_and_finds_the_same_pulses_and_windows(monkeypatch):
-    """The front end's PeakDetector leaves out the matched-filter fit: the same spikes (index,
-    peak amplitudes, snr, noise) as the full detector, hence the same windows, and no noise
-    correlation or fit matrix is ever computed (this fails if the detector's internals that
-    PeakDetector overrides are renamed)."""
+    """The front end's detector runs with ``fit=False``: the same spikes (index, peak
+    amplitudes, snr, noise) as the full detector, hence the same windows, and no noise
+    correlation or fit matrix is ever computed."""
     import bioai2d.dsp.spikes as spikes_mod
 
     x, rate = _filtered_demo(6.0)

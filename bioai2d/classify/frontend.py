@@ -21,7 +21,7 @@ through the graph. Two reasons:
 The cost is a second spike detector over the same samples. It is a cheaper
 one than the graph's: the episodes need each spike's index, its peak
 amplitudes and the noise (for the touch's force), never the matched-filter
-fit, so :class:`PeakDetector` skips the fit and the noise correlations it
+fit, so it runs with ``fit=False``, which skips the fit and the noise correlations it
 needs (those were ~70 % of the stage's cost on a touched pad). What it emits
 is otherwise the same: the fit takes no part in finding, grouping or
 accepting a pulse (tests/test_classify_kernels.py compares it with the full
@@ -43,42 +43,6 @@ from .episodes import EpisodeConfig, EpisodeSegmenter, EpisodeState
 FORCE_PER_VOLT = 2.0
 
 
-class _Sigmas:
-    """A noise model's sigmas without its correlations: all a pulse needs when nothing is fitted."""
-
-    __slots__ = ("sigma_ch", "sigma_sum")
-
-    def __init__(self, sigma_sum: float, sigma_ch: tuple[float, ...]):
-        self.sigma_sum, self.sigma_ch = sigma_sum, sigma_ch
-
-    def matrices(self, length: int) -> None:  # the detector asks for them when a pulse opens
-        return None
-
-
-class PeakDetector(SpikeDetector):
-    """The spike detector without the matched-filter fit (``fit``, ``fit_noise``, ``pulse_snr``
-    and ``misfit`` are left empty / 0): the same pulses at the same indices with the same
-    peak amplitudes, snr and noise, at a fraction of the cost on a touched pad.
-
-    It overrides two of the detector's internals (its noise model and its fit); the kernel
-    test that compares it with the full detector, and checks that no correlation is
-    estimated, fails if they change."""
-
-    _sig_for: object = None
-    _sig: _Sigmas | None = None
-
-    def _noise_model(self):
-        base = super()._noise_model()
-        if base is None:
-            return None
-        if base is not self._sig_for:  # one wrapper per noise model (the detector caches it)
-            self._sig_for, self._sig = base, _Sigmas(base.sigma_sum, base.sigma_ch)
-        return self._sig
-
-    def _fit(self, op) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
-        return (), (), 0.0, 0.0
-
-
 @dataclass
 class FrontEndState:
     detector: DetectorState
@@ -94,7 +58,7 @@ class EpisodeFrontEnd:
     def __init__(self, rate: float, episodes: EpisodeConfig, detector: dict, ratio_map: RatioMap,
                  channels: int = 4):
         self.rate = float(rate)
-        self.detector = PeakDetector(DetectorConfig.from_ms(self.rate, **detector), channels=channels)
+        self.detector = SpikeDetector(DetectorConfig.from_ms(self.rate, **detector), channels=channels, fit=False)
         self.segmenter = EpisodeSegmenter(episodes, self.rate)
         self.map = ratio_map
         self.spikes = 0

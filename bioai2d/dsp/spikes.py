@@ -449,7 +449,7 @@ class SpikeDetector:
     """Stateful detector: ``step(index, block)`` then, at end of stream, ``flush()``."""
 
     def __init__(self, config: DetectorConfig, channels: int = 4, state: DetectorState | None = None,
-                 gate: bool = True):
+                 gate: bool = True, fit: bool = True):
         if channels < 1:
             raise ConfigError(f"spike detector: need at least one channel, got {channels}")
         self.config = config
@@ -458,6 +458,11 @@ class SpikeDetector:
         #: them. False estimates them at every window's end, as a reference for
         #: what gating saves; the events are the same either way.
         self.gate = gate
+        #: The matched-filter fit (``fit``, ``fit_noise``, ``pulse_snr``, ``misfit``).
+        #: False leaves those empty / 0 and never estimates the noise correlations
+        #: the fit needs: the same pulses, indices, peaks, snr and noise, far
+        #: cheaper on a touched pad (the classifier's front end needs no more).
+        self.fit = fit
         self.state = state if state is not None else DetectorState(channels=channels)
         self._noise_cache: NoiseModel | None = None  # derived from history
         self._fix_history()
@@ -686,7 +691,7 @@ class SpikeDetector:
         op.sigma_sum = seg[2]
         op.sigma_ch = seg[3]
         op.noise = seg[4]
-        if op.noise is not None:
+        if op.noise is not None and self.fit:
             # the fit's matrices (and, gated, the noise correlations they come
             # from) now, while the pulse is open, not in the block that closes
             # it: that block's latency is then the fit's alone
@@ -735,6 +740,8 @@ class SpikeDetector:
 
     def _fit(self, op: _OpenPulse) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
         """Matched-filter amplitudes of a closed pulse (see the module docstring)."""
+        if not self.fit:
+            return (), (), 0.0, 0.0
         # (this runs once per pulse: a few numpy calls fewer each is what is left to gain)
         ch_sigma = np.maximum(np.array(op.sigma_ch, dtype=np.float64), _TINY_SIGMA)
 
