@@ -7,6 +7,8 @@ write.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import os
 from pathlib import Path
 
@@ -54,3 +56,11 @@ class FileSink(Sink):
             raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: {parent} is not a directory"))
         if writable and not os.access(parent if not path.exists() else path, os.W_OK):
             raise ConfigError(Problem(str(path), 0, f"{self.ctx.node}: not writable"))
+
+    async def stop_flusher(self) -> None:
+        """Cancel the sink's timed-flush task (``self._flusher``), if any, and wait until it is gone."""
+        task, self._flusher = getattr(self, "_flusher", None), None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task

@@ -112,13 +112,7 @@ class JsonlSink(FileSink):
             self._dirty.set()
 
     async def stop(self) -> None:
-        if self._flusher is not None:
-            self._flusher.cancel()
-            try:
-                await self._flusher
-            except asyncio.CancelledError:
-                pass
-            self._flusher = None
+        await self.stop_flusher()
         await self._flush()
         self._closed = True
         f, self._file = self._file, None

@@ -132,13 +132,7 @@ class RecorderSink(FileSink):
         self._flusher = asyncio.create_task(self._flush_loop(), name=f"bioai2d:{self.ctx.node}:flush")
 
     async def stop(self) -> None:
-        if self._flusher is not None:
-            self._flusher.cancel()
-            try:
-                await self._flusher
-            except asyncio.CancelledError:
-                pass
-            self._flusher = None
+        await self.stop_flusher()
         await self._close_writer()
         pool, self._pool = self._pool, None
         if pool is not None:
