@@ -17,7 +17,6 @@ import socket
 import ssl
 import struct
 import subprocess
-from typing import Any
 
 import pytest
 from pydantic import ValidationError
@@ -32,7 +31,7 @@ from bioai2d import wsproto
 from bioai2d.errors import UserError
 from bioai2d.stage import StageContext
 from bioai2d_plugins.websocket import WebsocketSink
-from test_websocket_sink import Harness, Reader, eventually, nonblocking, recv_json, request, touch
+from test_websocket_sink import Reader, eventually, nonblocking, recv_json, request, touch
 
 TIMEOUT = 10.0
 TOKEN = "correct-horse-battery-staple-42"
@@ -102,28 +101,6 @@ def test_rate_limiter_warns_once_then_drops_then_closes_and_forgives_a_client_th
 
 
 # ------------------------------------------------------------- harness
-
-
-@pytest.fixture
-async def make_sink(tmp_path):
-    made: list[WebsocketSink] = []
-
-    async def make(start: bool = True, **params: Any) -> Harness:
-        params.setdefault("port", 0)
-        h = Harness(sink=None)  # type: ignore[arg-type]
-        ctx = StageContext(node="ws", config_dir=tmp_path, topics=["touch", "spike"],
-                           demand_changed=lambda: h.demand_calls.append(1),
-                           report=lambda kind, **detail: h.reports.append((kind, detail)))
-        h.sink = WebsocketSink(WebsocketSink.Params(**params), ctx)
-        h.sink.prepare()
-        if start:
-            await h.sink.start()
-            made.append(h.sink)
-        return h
-
-    yield make
-    for sink in made:
-        await asyncio.wait_for(sink.stop(), 30)
 
 
 def sink_for(tmp_path, **params) -> WebsocketSink:

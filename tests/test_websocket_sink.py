@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -21,54 +21,10 @@ from websockets.uri import parse_uri
 from bioai2d import PROTOCOL_VERSION
 from bioai2d.errors import UserError
 from bioai2d.messages import Message, SampleBlock, Spike, Status, Touch, encode_event
-from bioai2d.stage import StageContext
 from bioai2d_plugins.websocket import WebsocketSink
+from ws_harness import Harness
 
 TIMEOUT = 10.0  # generous bound on any single wait; never a pass/fail threshold
-
-
-@dataclass
-class Harness:
-    sink: WebsocketSink
-    reports: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
-    demand_calls: list[int] = field(default_factory=list)
-
-    @property
-    def port(self) -> int:
-        return self.sink.address[1]
-
-    @property
-    def url(self) -> str:
-        return f"ws://127.0.0.1:{self.port}/"
-
-    def kinds(self) -> list[str]:
-        return [k for k, _ in self.reports]
-
-
-@pytest.fixture
-async def make_sink(tmp_path):
-    made: list[WebsocketSink] = []
-
-    async def make(start: bool = True, **params: Any) -> Harness:
-        params.setdefault("port", 0)
-        h = Harness(sink=None)  # type: ignore[arg-type]
-        ctx = StageContext(
-            node="ws",
-            config_dir=tmp_path,
-            topics=["touch", "spike"],
-            demand_changed=lambda: h.demand_calls.append(1),
-            report=lambda kind, **detail: h.reports.append((kind, detail)),
-        )
-        h.sink = WebsocketSink(WebsocketSink.Params(**params), ctx)
-        h.sink.prepare()
-        if start:
-            await h.sink.start()
-            made.append(h.sink)
-        return h
-
-    yield make
-    for sink in made:
-        await asyncio.wait_for(sink.stop(), 30)
 
 
 async def recv_json(ws: ClientConnection) -> dict[str, Any]:
