@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from bioai2d.locate.bench import finger_pulses
 from bioai2d.locate.methods import TouchLocator
 from bioai2d.locate.model import model_for_film
 from bioai2d.locate.tracker import Tracker, TrackerConfig
@@ -28,23 +29,9 @@ def loc():
 
 def _touches(loc, paths, speed, snr=300.0, pitch=2.0, seed=0):
     """Interleaved pulses of fingers moving along ``paths`` (callables u -> (x, y)),
-    one pulse per ``pitch`` mm each, at random phases: (index, finger, x, y, cov)."""
+    one pulse per ``pitch`` mm each, at random phases: (index, finger, x, y, cov, true x, true y)."""
     film, L = loc
-    rng = np.random.default_rng(seed)
-    out = []
-    for f, path in enumerate(paths):
-        length = math.hypot(*np.subtract(path(1.0), path(0.0)))
-        n = int(length / pitch)
-        t0 = rng.uniform(0, pitch / speed)
-        for k in range(n):
-            u = k / n
-            # hairs fire at jittered times around the crossing of their cell
-            t = t0 + u * length / speed + rng.uniform(-0.2, 0.2) * pitch / speed
-            out.append((int(round(t * RATE)), f, *path(u)))
-    out.sort()
-    xy = np.array([(x, y) for _, _, x, y in out])
-    a = film.split(xy[:, 0], xy[:, 1]) + rng.normal(0, 1 / snr, (len(out), 4))
-    r = L.locate(a, 1 / snr)
+    out, r = finger_pulses(L, film, paths, speed, snr, pitch, np.random.default_rng(seed), RATE)
     return [(i, f, float(r.x[k]), float(r.y[k]), (float(r.vxx[k]), float(r.vxy[k]), float(r.vyy[k])), x, y)
             for k, (i, f, x, y) in enumerate(out)]
 

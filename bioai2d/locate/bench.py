@@ -281,6 +281,24 @@ def _circles(model, film, snr: float, rng, speeds=(10.0, 50.0, 100.0, 200.0), ra
     return out
 
 
+def finger_pulses(loc: TouchLocator, film, paths, speed: float, snr: float, pitch: float, rng, rate: float):
+    """Fingers moving at ``speed`` along ``paths`` (callables u -> (x, y)), one pulse per
+    ``pitch`` mm each at a random phase, the hairs firing at jittered times around the
+    crossing of their cell: the pulses ``(index, finger, x, y)`` in time order, and
+    ``loc``'s estimates of them (amplitudes with noise at ``snr``)."""
+    pulses = []
+    for f, path in enumerate(paths):
+        length = math.hypot(*np.subtract(path(1.0), path(0.0)))
+        n = int(length / pitch)
+        t0 = rng.uniform(0, pitch / speed)
+        for k in range(n):
+            t = t0 + k / n * length / speed + rng.uniform(-0.2, 0.2) * pitch / speed
+            pulses.append((int(round(t * rate)), f, *path(k / n)))
+    pulses.sort()
+    xy = np.array([(x, y) for _, _, x, y in pulses])
+    return pulses, loc.locate(film.split(xy[:, 0], xy[:, 1]) + rng.normal(0, 1 / snr, (len(pulses), 4)), 1 / snr)
+
+
 def _crossings(model, film, snr: float, seeds: int = 20, speed: float = 80.0, pitch: float = 2.0) -> int:
     """Two fingers crossing in an X (one pulse per 2 mm hair each, random phases):
     in how many of ``seeds`` runs do they swap ids (away from the crossing point)?"""
@@ -291,18 +309,7 @@ def _crossings(model, film, snr: float, seeds: int = 20, speed: float = 80.0, pi
     paths = [lambda u: (15 + 70 * u, 20 + 60 * u), lambda u: (15 + 70 * u, 80 - 60 * u)]
     swaps = 0
     for seed in range(seeds):
-        rng = np.random.default_rng(seed)
-        pulses = []
-        for f, path in enumerate(paths):
-            length = math.hypot(*np.subtract(path(1.0), path(0.0)))
-            n = int(length / pitch)
-            t0 = rng.uniform(0, pitch / speed)
-            for k in range(n):
-                t = t0 + k / n * length / speed + rng.uniform(-0.2, 0.2) * pitch / speed
-                pulses.append((int(round(t * rate)), f, *path(k / n)))
-        pulses.sort()
-        xy = np.array([(x, y) for _, _, x, y in pulses])
-        r = loc.locate(film.split(xy[:, 0], xy[:, 1]) + rng.normal(0, 1 / snr, (len(pulses), 4)), 1 / snr)
+        pulses, r = finger_pulses(loc, film, paths, speed, snr, pitch, np.random.default_rng(seed), rate)
         tr = Tracker(TrackerConfig())
         ids: dict[int, set[int]] = {0: set(), 1: set()}
         for k, (i, f, x, y) in enumerate(pulses):
