@@ -186,8 +186,9 @@ class ReplaySource(Source):
             if not self.params.loop:
                 return None
             off = self._offset = self._first
-        if off + size <= self._stop(off) or not self.params.loop:
-            return data[off : min(off + size, self._stop(off))]  # a view (only the last block may be short)
+        stop = self._stop(off)
+        if off + size <= stop or not self.params.loop:
+            return data[off : min(off + size, stop)]  # a view (only the last block may be short)
         parts, need = [], size
         while need > 0:  # across the wrap: tail + head (+ more, if the loop is short)
             stop = self._stop(off)
