@@ -244,6 +244,9 @@ async def test_dashboard_shows_the_simulated_stroke(chromium, tmp_path):
             m = await watcher.idle_becomes(lambda idle: {"agent", "classifier", "scope"} <= idle, "the scope idle",
                                            mark)
             assert "locator" not in m["idle"] and "filter" not in m["idle"]  # the pad panel is still open
+            # (the daemon's demand event, on another connection, can arrive before the page's own
+            # `subscribed` reply: wait for the reply, then the set must be exactly the pad's)
+            await until(page, "() => !dash.subscribed.includes('scope')", "scope unsubscribed")
             sub = set(await page.evaluate("() => dash.subscribed"))
             assert sub == {"touch", "track", "status"}
             # Reopening a panel subscribes again.
