@@ -18,6 +18,14 @@ from bioai2d.errors import ConfigError, Problem
 from bioai2d.stage import Sink, StageContext, StageParams
 
 
+async def in_writer(pool, fn, *args):
+    """``fn(*args)`` in the sink's writer thread pool. The write is shielded from
+    the caller's cancellation: the caller has already taken the data out of its
+    buffer, so a write still queued behind another when a stop cancels the
+    timed flush must run, not be dropped (that lost whole buffers of lines)."""
+    return await asyncio.shield(asyncio.get_running_loop().run_in_executor(pool, fn, *args))
+
+
 class FileSinkParams(StageParams):
     path: str = Field(min_length=1, description="output file, relative to the config folder")
     topics: list[str] | None = Field(None, description="topics to write; null = every wired topic")

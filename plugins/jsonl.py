@@ -34,7 +34,7 @@ from bioai2d.errors import StageError, UserError
 from bioai2d.messages import Message, encode_event
 from bioai2d.stage import StageContext, StageParams
 
-from .filesink import FileSink, FileSinkParams
+from .filesink import FileSink, FileSinkParams, in_writer
 
 
 class JsonlSink(FileSink):
@@ -159,7 +159,7 @@ class JsonlSink(FileSink):
         lines, self._buf, self._size = self._buf, [], 0
         self.lines += len(lines)
         text = "\n".join(lines) + "\n"
-        await asyncio.get_running_loop().run_in_executor(self._writer, self._write, self._file, text)
+        await in_writer(self._writer, self._write, self._file, text)
 
     @staticmethod
     def _write(f: IO[str] | IO[bytes], text: str) -> None:

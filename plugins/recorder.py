@@ -44,7 +44,7 @@ from bioai2d.messages import Message, SampleBlock
 from bioai2d.recording import EXTENSION, RecordingWriter
 from bioai2d.stage import StageContext, StageParams
 
-from .filesink import FileSink, FileSinkParams
+from .filesink import FileSink, FileSinkParams, in_writer
 
 #: Paths that a recorder of this process created: never replaced, whatever ``if_exists`` says.
 _CLAIMED: set[Path] = set()
@@ -185,7 +185,7 @@ class RecorderSink(FileSink):
     async def _run(self, fn: Any, *args: Any) -> Any:
         if self._pool is None:  # not started (direct use): write on the caller's thread
             return fn(*args)
-        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+        return await in_writer(self._pool, fn, *args)
 
     async def _flush(self, seal: bool) -> None:
         async with self._lock:

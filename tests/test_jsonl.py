@@ -240,3 +240,37 @@ async def test_a_failed_write_is_cut_back_to_the_last_whole_line(tmp_path: Path,
     monkeypatch.setattr(os, "write", real_write)
     assert path.read_text().endswith("\n") and len(read_lines(path)) == 1  # no cut line left behind
     await sink.stop()
+
+
+async def test_a_write_queued_when_stop_cancels_the_timed_flush_is_not_lost(tmp_path: Path, monkeypatch) -> None:
+    """A slow disk: the timed flush has taken the buffer and queued its write behind
+    another when stop() cancels it. The queued write must still run: every line
+    reaches the file (a cancelled executor job used to drop a whole buffer)."""
+    import threading
+
+    real, disk = JsonlSink._write, threading.Event()
+    calls = []
+
+    def slow(f, text):
+        calls.append(text)
+        if len(calls) == 1:
+            disk.wait(10)  # the first write hangs until the test lets the disk go
+        real(f, text)
+
+    monkeypatch.setattr(JsonlSink, "_write", staticmethod(slow))
+    # every consumed line fills the buffer (max_buffer 1): consume() writes it itself
+    sink = make(tmp_path, flush_interval=0.001, max_buffer=1, status=True)
+    await sink.start()
+    consuming = asyncio.create_task(sink.consume("events", "touch", TOUCH))
+    for _ in range(200):  # ... and the (hung) disk has it
+        if calls:
+            break
+        await asyncio.sleep(0.005)
+    sink.publish_status(Status(index=0, rate=10000.0, node="x", kind="ok"))
+    await asyncio.sleep(0.05)  # the timed flush takes that line and queues its write behind
+    stopping = asyncio.create_task(sink.stop())  # cancels the timed flush mid-wait
+    await asyncio.sleep(0.05)
+    disk.set()
+    await asyncio.wait_for(consuming, 10)
+    await asyncio.wait_for(stopping, 10)
+    assert len(read_lines(tmp_path / "events.jsonl")) == 2
