@@ -118,3 +118,28 @@ def test_eval_prints_the_table_and_writes_confusion_pngs(recording, tmp_path, ca
     assert r["trial"]["n"] == 3 and 3 <= r["seg5s"]["n"] <= r["seg2s"]["n"] <= r["window"]["n"]
     assert r["context_window"]["n"] == r["window"]["n"]
     assert r["context_sweep"]["0"] == r["episode"]  # no context: the episode's own verdict
+
+
+def test_a_larger_population_reuses_the_cached_people(tmp_path, monkeypatch):
+    """Participant k depends only on (population, k): growing a cached population from 2 to 3
+    people simulates only the third, and gives exactly what simulating all 3 gives."""
+    from bioai2d.classify import dataset as D
+
+    spec = D.SimSpec(population=7, count=2, duration=0.6, rest=0.3)
+    cfg = EpisodeConfig()
+    calls: list[int] = []
+    real = D._simulate_one
+    monkeypatch.setattr(D, "_simulate_one", lambda job: calls.append(job[1]) or real(job))
+    D.simulated(spec, cfg, tmp_path, workers=1)
+    assert calls == [1, 2]
+    grown = D.simulated(D.SimSpec(population=7, count=3, duration=0.6, rest=0.3), cfg, tmp_path, workers=1)
+    assert calls == [1, 2, 3]
+    fresh = D.simulated(D.SimSpec(population=7, count=3, duration=0.6, rest=0.3), cfg, None, workers=1)
+    assert grown.participants == fresh.participants and len(set(fresh.participants)) == 3
+    for k, v in vars(fresh).items():
+        if isinstance(v, np.ndarray):
+            np.testing.assert_array_equal(getattr(grown, k), v, err_msg=k)
+    # and the grown set is itself cached: asking again simulates nobody
+    D.simulated(D.SimSpec(population=7, count=3, duration=0.6, rest=0.3), cfg, tmp_path, workers=1)
+    assert calls == [1, 2, 3, 1, 2, 3]
+    assert not list(tmp_path.glob(".*tmp"))

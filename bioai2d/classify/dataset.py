@@ -28,12 +28,13 @@ import hashlib
 import json
 import math
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
+from ..atomic import replaced_atomically
 from ..errors import InputError, UserError
 from ..sensor.gestures import EMOTIONS, GESTURES
 from .episodes import EpisodeConfig, Window
@@ -87,7 +88,9 @@ class WindowSet:
     def save(self, path: Path) -> None:
         arrays = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
         meta = {"participants": self.participants, "rate": self.rate, "factor": self.factor, "episodes": self.episodes}
-        np.savez_compressed(path, meta=json.dumps(meta), **arrays)
+        # atomically: an interrupted run must not leave a half cache that later runs trust
+        with replaced_atomically(Path(path)) as tmp, open(tmp, "wb") as f:
+            np.savez_compressed(f, meta=json.dumps(meta), **arrays)
 
     @classmethod
     def load(cls, path: Path) -> "WindowSet":
@@ -276,23 +279,47 @@ def _simulate_one(args) -> WindowSet:
     return windows_from_signal(res.samples, res.rate, rows, config, source=sc.name)
 
 
+def _cache_path(cache: Path, spec: SimSpec, config: EpisodeConfig) -> Path:
+    key = hashlib.sha1(json.dumps([vars(spec), config.to_dict(), DETECTOR, 2], sort_keys=True, default=list)
+                       .encode()).hexdigest()[:12]
+    return cache / f"sim-pop{spec.population}-{spec.count}x{spec.duration:g}-{key}.npz"
+
+
+def _cached_prefix(cache: Path, spec: SimSpec, config: EpisodeConfig) -> tuple[int, WindowSet | None]:
+    """The largest cached population ``spec.population``/1..m with m < ``spec.count`` and otherwise
+    the same spec: participant k depends only on (population, k), never on the count, so growing a
+    training population simulates only the new people."""
+    best = 0
+    for f in cache.glob(f"sim-pop{spec.population}-*x{spec.duration:g}-*.npz"):
+        try:
+            m = int(f.name.split("-")[2].split("x")[0])
+        except ValueError:
+            continue
+        if best < m < spec.count and f == _cache_path(cache, replace(spec, count=m), config):
+            best = m
+    if not best:
+        return 0, None
+    return best, WindowSet.load(_cache_path(cache, replace(spec, count=best), config))
+
+
 def simulated(spec: SimSpec, config: EpisodeConfig, cache: Path | None = None, workers: int = 2,
               log=lambda *a: None) -> WindowSet:
     """All participants of ``spec`` (cached as npz under ``cache``, keyed by the spec and the config)."""
-    key = hashlib.sha1(json.dumps([vars(spec), config.to_dict(), DETECTOR, 2], sort_keys=True, default=list)
-                       .encode()).hexdigest()[:12]
-    path = cache / f"sim-pop{spec.population}-{spec.count}x{spec.duration:g}-{key}.npz" if cache else None
+    path = _cache_path(cache, spec, config) if cache else None
     if path is not None and path.exists():
         return WindowSet.load(path)
-    jobs = [(spec, k, config) for k in range(1, spec.count + 1)]
-    parts: list[WindowSet] = []
+    done, head = _cached_prefix(cache, spec, config) if cache else (0, None)
+    parts: list[WindowSet] = [head] if head is not None else []
+    if done:
+        log(f"  participants 1..{done} of population {spec.population} from the cache")
+    jobs = [(spec, k, config) for k in range(done + 1, spec.count + 1)]
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
-            for k, p in enumerate(ex.map(_simulate_one, jobs), 1):
+            for k, p in enumerate(ex.map(_simulate_one, jobs), done + 1):
                 log(f"  simulated participant {k}/{spec.count} of population {spec.population}: {len(p)} windows")
                 parts.append(p)
     else:
-        for k, job in enumerate(jobs, 1):
+        for k, job in enumerate(jobs, done + 1):
             parts.append(_simulate_one(job))
             log(f"  simulated participant {k}/{spec.count} of population {spec.population}: {len(parts[-1])} windows")
     ws = WindowSet.concat(parts)
