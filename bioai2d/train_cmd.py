@@ -4,6 +4,7 @@
                   [--train-participants N] [--test-participants N] [--duration S]      # simulated data
                   [--recording REC [--labels L.csv]]... [--holdout NAME]...            # your recordings
     bioai2d train --suite DIR ...      # every row of the eval table (docs/classifier.md)
+    bioai2d train --ensemble A.onnx B.onnx ... --out MODEL.onnx   # average trained models
 
 Data: by default synthetic participants from the simulator (training and
 held-out people from different population seeds); with ``--recording``
@@ -81,6 +82,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--ensemble", nargs="+", metavar="MODEL",
+                   help="train nothing: write --out as the average of these trained models "
+                        "(same features; needs the onnx package, not torch)")
     add_data_arguments(p)
 
 
@@ -169,6 +173,14 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.ensemble:
+        if not args.out:
+            raise UserError("--ensemble needs --out (the model file to write)")
+        from .classify.ensemble import ensemble
+
+        meta = ensemble([Path(x) for x in args.ensemble], Path(args.out))
+        print(f"wrote {args.out}: {meta['model']}, {meta['params']} parameters", file=sys.stderr)
+        return 0
     from .classify.train import require_torch
 
     require_torch()  # before any work: a clear message if torch is missing
