@@ -359,7 +359,110 @@ class Action(Message):
 
 def encode_event(msg: Message, topic: str | None = None) -> str:
     """The one JSON encoding of an event (websocket frames and JSON lines alike)."""
+    fast = _FAST.get(msg.__class__)
+    if fast is not None:
+        try:
+            line = fast(msg, topic or msg.topic)
+        except Exception:  # (anything unusual: the general path decides, and raises)
+            line = None
+        if line is not None:
+            return line
     return json.dumps(msg.to_event(topic), separators=(",", ":"), allow_nan=False)
+
+
+# Fast paths of encode_event for the per-pulse topics (touch, track, swipe: a
+# JSON-lines sink spent ~9 us an event building the dict and walking it in
+# json.dumps). Each writes the very string json.dumps gives for to_event(): the
+# same keys in the same order, floats by float.__repr__ (json's own: shortest
+# round-trip), strings by json's encode_basestring_ascii, non-finite payload
+# floats as null (_finite). Anything else (a non-finite t, a flag that is not a
+# str, an id that is a bool or a numpy integer) raises inside and takes the
+# general path, so the output never differs (tests/test_jsonl.py compares them).
+# Only exact classes are listed: a subclass may override payload().
+_fr = float.__repr__
+_js = json.encoder.encode_basestring_ascii
+_isfinite = math.isfinite
+
+
+def _num(v: Any) -> str:
+    v = float(v)
+    return _fr(v) if _isfinite(v) else "null"
+
+
+def _int(v: Any) -> str:
+    if v.__class__ is not int:
+        raise TypeError("not an int")  # (a bool or a numpy integer: the general path)
+    return int.__repr__(v)
+
+
+def _bool(v: Any) -> str:
+    if v is True:
+        return "true"
+    if v is False:
+        return "false"
+    raise TypeError("not a bool")
+
+
+def _time(v: Any) -> str:
+    if not _isfinite(v):
+        raise ValueError("non-finite time")  # (json.dumps refuses it: so must we)
+    return _fr(v)
+
+
+def _str(v: Any) -> str:
+    if not isinstance(v, str):
+        raise TypeError("not a str")
+    return _js(v)
+
+
+def _encode_touch(m: Touch, topic: str) -> str:
+    flags = m.flags
+    fl = "[" + ",".join([_str(f) for f in flags]) + "]" if flags else "[]"
+    return (f'{{"topic":{_str(topic)},"t":{_time(m.index / m.rate)},"x":{_num(m.x)},"y":{_num(m.y)},'
+            f'"force":{_num(m.force)},"sigma":{_num(m.sigma)},"snr":{_num(m.snr)},"flags":{fl},'
+            f'"sigma_x":{_num(m.sigma_x)},"sigma_y":{_num(m.sigma_y)},"cov_xy":{_num(m.cov_xy)},'
+            f'"amplitude":{_num(m.amplitude)},"method":{_str(m.method)}}}')
+
+
+def _encode_track(m: Track, topic: str) -> str:
+    return (f'{{"topic":{_str(topic)},"t":{_time(m.index / m.rate)},"id":{_int(m.id)},"x":{_num(m.x)},'
+            f'"y":{_num(m.y)},"vx":{_num(m.vx)},"vy":{_num(m.vy)},"speed":{_num(m.speed)},'
+            f'"rate_speed":{_num(m.rate_speed)},"rate":{_num(m.pulse_rate)},"n":{_int(m.n)},'
+            f'"sigma":{_num(m.sigma)},"ended":{_bool(m.ended)},"held":{_bool(m.held)}}}')
+
+
+def _encode_swipe(m: Swipe, topic: str) -> str:
+    return (f'{{"topic":{_str(topic)},"t":{_time(m.index / m.rate)},"id":{_int(m.id)},'
+            f'"direction":{_str(m.direction)},"dx":{_num(m.dx)},"dy":{_num(m.dy)},"speed":{_num(m.speed)},'
+            f'"t_start":{_time(m.start / m.rate)}}}')
+
+
+_FAST: dict[type, Any] = {Touch: _encode_touch, Track: _encode_track, Swipe: _encode_swipe}
+
+
+def _maker(cls: type) -> Any:
+    """A constructor of ``cls`` (a frozen, slotted message dataclass without
+    ``__post_init__``) taking every field, by name or in order, no defaults: the
+    same object as ``cls(...)``, its slots set through their descriptors instead
+    of the frozen ``__init__``'s ``object.__setattr__`` per field (~1.3 of 2.5 us
+    for a Touch; the locator and the tracker make one per pulse)."""
+    from dataclasses import fields
+
+    names = [f.name for f in fields(cls)]
+    ns: dict[str, Any] = {"_new": object.__new__, "_cls": cls}
+    for n in names:
+        desc = next(k.__dict__[n] for k in cls.__mro__ if n in k.__dict__)
+        ns[f"_set_{n}"] = desc.__set__
+    body = "".join(f"    _set_{n}(o, {n})\n" for n in names)
+    exec(f"def make({', '.join(names)}):\n    o = _new(_cls)\n{body}    return o\n", ns)
+    make = ns["make"]
+    make.__doc__ = f"``{cls.__name__}(...)`` with every field given (see :func:`_maker`)."
+    return make
+
+
+#: fast constructors (every field required) of the per-pulse messages
+new_touch = _maker(Touch)
+new_track = _maker(Track)
 
 
 @dataclass(frozen=True, slots=True)

@@ -35,9 +35,9 @@ from pydantic import Field
 from bioai2d.errors import ConfigError, InputError, Problem
 from bioai2d.locate.calibration import Calibration
 from bioai2d.locate.force import F_MAX, ForceCurve, profile_curve
-from bioai2d.locate.methods import FLAGS, OK, REASONS, TouchLocator
+from bioai2d.locate.methods import FLAGS, OK, REASONS, TouchLocator, flag_names
 from bioai2d.locate.model import model_for_film
-from bioai2d.messages import Message, Spike, Touch
+from bioai2d.messages import Message, Spike, Touch, new_touch
 from bioai2d.sensor.film import DEFAULT_R_EX, DEFAULT_SHEET_RESISTANCE, film_for_profile, get_film
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
 
@@ -176,6 +176,7 @@ class Locator(Transform):
         else:
             self.force_curve = None
         self._force = _OneForce(self.force_curve) if self.force_curve is not None else None
+        self._method = p.method
         self.counters: dict[str, int] = {r: 0 for r in REASONS}
         for _, name in FLAGS:
             self.counters.setdefault(name, 0)
@@ -195,36 +196,43 @@ class Locator(Transform):
             raise InputError(f"{self.ctx.node}: expected a Spike on {port!r}, got {type(msg).__name__}")
         # each amplitude's own noise; an older detector gives only the sum's
         # (independent, equal channel noise: half of it per channel)
-        sigma = msg.channel_noise if len(msg.channel_noise) == 4 else msg.noise / 2.0
-        est = self.kernel.locate_one(msg.amplitudes, sigma, msg.peak if len(msg.peak) == 4 else None,
-                                     msg.misfit if math.isfinite(msg.misfit) else 0.0)
-        self.counters[REASONS[est.reason]] += 1
+        sigma = msg.channel_noise
+        if len(sigma) != 4:
+            sigma = msg.noise / 2.0
+        peak = msg.peak
+        misfit = msg.misfit
+        est = self.kernel.locate_one(msg.amplitudes, sigma, peak if len(peak) == 4 else None,
+                                     misfit if math.isfinite(misfit) else 0.0)
+        counters = self.counters
+        counters[REASONS[est.reason]] += 1
         if est.reason != OK:
             return []
-        flags = est.flag_names
+        flags = flag_names(est.flags)
         for f in flags:
-            self.counters[f] += 1
-        a = abs(est.amplitude)
+            counters[f] += 1
+        amplitude = est.amplitude
+        a = abs(amplitude)
         if self._force is None:
             force = a * float(self.params.force_per_volt)
         else:
             force = self._force(a)
         snr = msg.pulse_snr if msg.pulse_snr > 0 else msg.snr
         vxx, vxy, vyy = est.cov
-        touch = Touch(
+        # (new_touch: Touch(...) with every field, without the frozen __init__'s cost)
+        touch = new_touch(
             index=msg.index,
             rate=msg.rate,
             x=est.x,
             y=est.y,
             force=force if math.isfinite(force) else 0.0,
-            sigma=est.sigma,
+            sigma=math.sqrt(max(vxx + vyy, 0.0) / 2),  # (Estimate.sigma)
             snr=float(snr) if math.isfinite(snr) else 0.0,
             flags=flags,
             sigma_x=math.sqrt(max(vxx, 0.0)),
             sigma_y=math.sqrt(max(vyy, 0.0)),
             cov_xy=vxy,
-            amplitude=est.amplitude,
-            method=self.params.method,
+            amplitude=amplitude,
+            method=self._method,
             amplitudes=tuple(msg.amplitudes),
             channel_noise=tuple(sigma) if isinstance(sigma, tuple) else (float(sigma),) * 4,
         )

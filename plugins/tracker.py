@@ -27,7 +27,7 @@ from pydantic import Field
 from bioai2d.errors import ConfigError, InputError, Problem
 from bioai2d.locate.speed import RateSpeed
 from bioai2d.locate.tracker import Tracker as _Kernel, TrackerConfig, TrackerState, TrackUpdate
-from bioai2d.messages import Message, Swipe, Touch, Track
+from bioai2d.messages import Message, Swipe, Touch, Track, new_track
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
 
 
@@ -63,6 +63,7 @@ class Tracker(Transform):
         self.kernel = _Kernel(self._cfg, RateSpeed.from_profile(ctx.profile),
                               locator=self._stack_locator(p.calibration) if p.stack else None)
         self._rate: float | None = None
+        self._ignore = frozenset(p.ignore_flags)
         self.ignored = 0
 
     def _stack_locator(self, calibration: str | None):
@@ -86,15 +87,17 @@ class Tracker(Transform):
         return TouchLocator(model, "bayes")
 
     def _track(self, u: TrackUpdate, rate: float) -> tuple[str, Message]:
-        return ("track", Track(index=u.index, rate=rate, id=u.id, x=u.x, y=u.y, vx=u.vx, vy=u.vy, speed=u.speed,
-                               rate_speed=u.rate_speed, pulse_rate=u.rate, n=u.n, sigma=u.sigma, ended=u.ended,
-                               held=u.held))
+        # (new_track: Track(...) with every field, without the frozen __init__'s cost)
+        return ("track", new_track(index=u.index, rate=rate, id=u.id, x=u.x, y=u.y, vx=u.vx, vy=u.vy, speed=u.speed,
+                                   rate_speed=u.rate_speed, pulse_rate=u.rate, n=u.n, sigma=u.sigma, ended=u.ended,
+                                   held=u.held))
 
     def process(self, port: str, msg: Message) -> Emitted:
         if not isinstance(msg, Touch):
             raise InputError(f"{self.ctx.node}: expected a Touch on {port!r}, got {type(msg).__name__}")
         self._rate = msg.rate
-        if any(f in self.params.ignore_flags for f in msg.flags):
+        flags = msg.flags
+        if flags and any(f in self._ignore for f in flags):
             self.ignored += 1
             return []
         # the touch's own covariance (a locator without one: its sigma on both axes)

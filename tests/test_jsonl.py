@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 from pydantic import ValidationError
 
 from bioai2d.errors import UserError
@@ -274,3 +275,53 @@ async def test_a_write_queued_when_stop_cancels_the_timed_flush_is_not_lost(tmp_
     await asyncio.wait_for(consuming, 10)
     await asyncio.wait_for(stopping, 10)
     assert len(read_lines(tmp_path / "events.jsonl")) == 2
+
+
+# encode_event's fast paths (touch, track, swipe) write what json.dumps writes
+
+
+def _general(msg, topic=None):
+    return json.dumps(msg.to_event(topic), separators=(",", ":"), allow_nan=False)
+
+
+_odd_floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 1e-300, 5e-324,
+                                                                                         1e16, 1e22, 0.1, 1 / 3]))
+_texts = st.text(max_size=6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(index=st.integers(0, 10**12), rate=st.sampled_from([10000.0, 44100.0, 3.0, 1e-3]), f=st.lists(_odd_floats, min_size=10, max_size=10),
+       flags=st.lists(_texts, max_size=3), method=_texts, topic=st.one_of(st.none(), _texts),
+       ints=st.lists(st.integers(-(2**63), 2**63), min_size=3, max_size=3), bools=st.lists(st.booleans(), min_size=2, max_size=2))
+def test_the_fast_event_encodings_are_json_dumps(index, rate, f, flags, method, topic, ints, bools):
+    from bioai2d.messages import Swipe, Track
+
+    msgs = [Touch(index=index, rate=rate, x=f[0], y=f[1], force=f[2], sigma=f[3], snr=f[4], flags=tuple(flags),
+                  sigma_x=f[5], sigma_y=f[6], cov_xy=f[7], amplitude=f[8], method=method,
+                  amplitudes=(1.0, 2.0, 3.0, 4.0)),
+            Track(index=index, rate=rate, id=ints[0], x=f[0], y=f[1], vx=f[2], vy=f[3], speed=f[4], rate_speed=f[5],
+                  pulse_rate=f[6], n=ints[1], sigma=f[7], ended=bools[0], held=bools[1]),
+            Swipe(index=index, rate=rate, id=ints[2], direction=method, dx=f[0], dy=f[1], speed=f[2],
+                  start=ints[1] % (10**9))]
+    for m in msgs:
+        line = encode_event(m, topic)
+        assert line == _general(m, topic)
+        assert json.loads(line)["topic"] == (topic or m.topic)
+
+
+def test_unusual_field_types_take_the_general_path():
+    from bioai2d.messages import Track
+
+    # numpy scalars, a bool id: whatever json.dumps does (encode or refuse), encode_event does
+    for m in (Touch(index=np.int64(7), rate=10000.0, x=np.float64(1.5), y=np.float32(0.1), flags=("a\u00e9\n",)),
+              Track(index=3, rate=10000.0, id=True, n=2),
+              Track(index=3, rate=10000.0, id=np.int64(2)),
+              Track(index=3, rate=10000.0, ended=np.bool_(True)),
+              Touch(index=1, rate=0.0), Touch(index=1, rate=float("nan")), Touch(index=1, rate=10.0, flags=(1,))):
+        try:
+            want = _general(m)
+        except Exception as exc:
+            with pytest.raises(type(exc)):
+                encode_event(m)
+        else:
+            assert encode_event(m) == want

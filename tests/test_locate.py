@@ -369,3 +369,110 @@ def test_bench_per_spike_speed_times_every_method_on_the_same_pulses():
     for r in rows:  # figures, not verdicts: every method timed, finite and positive
         assert all(0 < r[m] < 1e6 for m in ("ratio", "isoline", "ml", "bayes"))
         assert r["ml/isoline"] == pytest.approx(r["ml"] / r["isoline"])
+
+
+# ------------------------------------------------------------ the disk cache of the tables
+
+
+def _small_film_model():
+    from bioai2d.locate.model import ForwardModel
+
+    f = get_film(60.0, 40.0, (21, 17), 1e8, 1e6)
+    return ForwardModel.from_film(f)
+
+
+def _fingerprint(m, T):
+    return (m._coef.tobytes(), T.table.tobytes(), T.curves[0].r.tobytes(), T.curves[0].pos.tobytes(),
+            T.curves[1].r.tobytes(), T.curves[1].pos.tobytes())
+
+
+def test_cached_tables_are_the_built_ones_bit_for_bit(tmp_path, monkeypatch):
+    monkeypatch.setenv("BIOAI2D_CACHE", "off")
+    m0 = _small_film_model()
+    built = _fingerprint(m0, M.IsolineTable(m0, 24))
+    monkeypatch.delenv("BIOAI2D_CACHE")
+    monkeypatch.delenv("BIOAI2D_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # honoured
+    m1 = _small_film_model()
+    first = _fingerprint(m1, M.IsolineTable(m1, 24))
+    files = sorted(p.name.split("-")[0] for p in (tmp_path / "bioai2d").iterdir())
+    assert files == ["isoline", "model", "radius"]
+    m2 = _small_film_model()
+    T2 = M.IsolineTable(m2, 24)
+    assert _fingerprint(m2, T2) == first == built
+    assert m2.near_radius == m1.near_radius == m0.near_radius
+    # and the lookups of a table read back are the built table's
+    rx, ry = m0.ratios(np.array([10.0, 30.0, 55.0]), np.array([5.0, 20.0, 39.0]))
+    assert np.array_equal(T2.lookup(rx, ry), M.IsolineTable(m0, 24).lookup(rx, ry))
+
+
+def test_a_damaged_cache_file_is_rebuilt_and_an_unwritable_one_ignored(tmp_path, monkeypatch):
+    monkeypatch.setenv("BIOAI2D_CACHE_DIR", str(tmp_path / "c"))
+    m = _small_film_model()
+    ref = M.IsolineTable(m, 20).table.tobytes()
+    for p in (tmp_path / "c").glob("isoline-*.npz"):
+        p.write_bytes(p.read_bytes()[:100])  # truncated
+    assert M.IsolineTable(_small_film_model(), 20).table.tobytes() == ref
+    for p in (tmp_path / "c").glob("isoline-*.npz"):
+        p.write_bytes(b"not a zip at all")
+    assert M.IsolineTable(_small_film_model(), 20).table.tobytes() == ref
+    # a folder that cannot be created (a file in its way): built, nothing raised
+    (tmp_path / "blocked").write_text("a file, not a folder")
+    monkeypatch.setenv("BIOAI2D_CACHE_DIR", str(tmp_path / "blocked" / "sub"))
+    assert M.IsolineTable(_small_film_model(), 20).table.tobytes() == ref
+
+
+def test_the_cache_keeps_a_bounded_number_of_files(tmp_path, monkeypatch):
+    from bioai2d.locate import cache
+
+    monkeypatch.setenv("BIOAI2D_CACHE_DIR", str(tmp_path))
+    for k in range(7):
+        got = cache.cached_arrays("t", cache.digest("t", [str(k)]), lambda k=k: {"a": np.full(3, float(k))}, keep=3)
+        assert got["a"][0] == k
+    assert len(list(tmp_path.glob("t-*.npz"))) == 3
+    # a hit returns the stored arrays without building
+    key = cache.digest("t", ["6"])
+    assert cache.cached_arrays("t", key, lambda: pytest.fail("rebuilt"), keep=3)["a"][0] == 6.0
+    monkeypatch.setenv("BIOAI2D_CACHE", "off")
+    assert cache.cache_dir() is None
+
+
+def test_the_cache_folder_follows_the_environment(tmp_path, monkeypatch):
+    from bioai2d.locate import cache
+
+    for var in ("BIOAI2D_CACHE", "BIOAI2D_CACHE_DIR", "CACHE_DIRECTORY", "XDG_CACHE_HOME"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache.cache_dir() == tmp_path / "home" / ".cache" / "bioai2d"
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/ignored")
+    assert cache.cache_dir() == tmp_path / "home" / ".cache" / "bioai2d"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.cache_dir() == tmp_path / "xdg" / "bioai2d"
+    monkeypatch.setenv("CACHE_DIRECTORY", str(tmp_path / "unit"))  # systemd's CacheDirectory=
+    assert cache.cache_dir() == tmp_path / "unit"
+    monkeypatch.setenv("BIOAI2D_CACHE_DIR", str(tmp_path / "mine"))
+    assert cache.cache_dir() == tmp_path / "mine"
+    monkeypatch.setenv("BIOAI2D_CACHE", "off")
+    assert cache.cache_dir() is None
+
+
+def test_the_one_pulse_normal_equations_are_the_models(model):
+    """_gauss_newton_at (the ml one-pulse inner loop, written out) against the same
+    quantities from ForwardModel.evaluate in numpy, on and off the pad (mirrored)."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        x, y = rng.uniform(-30, 130), rng.uniform(-30, 130)
+        b = rng.uniform(0.01, 0.3, 4)
+        w = 1.0 / rng.uniform(1e-5, 1e-3, 4) ** 2
+        got = M._gauss_newton_at(model, float(x), float(y), b.tolist(), w.tolist(), (w * b).tolist())
+        f, fx, fy = (a[0] for a in model.evaluate(np.array([x]), np.array([y])))
+        A = np.sum(w * b * f) / np.sum(w * f * f)
+        r = b - A * f
+        J = np.stack([A * fx, A * fy, f], axis=-1)
+        H = J.T @ (w[:, None] * J)
+        g = J.T @ (w * r)
+        want = [A, H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2], H[2, 2], *g, np.sum(w * r * r)]
+        scale = [abs(A), *[np.sqrt(abs(H[i, i] * H[j, j])) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))],
+                 *np.sqrt(np.diag(H) * np.sum(w * r * r)), np.sum(w * b * b)]
+        for k, (a, e, s) in enumerate(zip(got, want, scale)):
+            assert abs(a - e) <= 1e-9 * s + 1e-300, (k, a, e)

@@ -361,3 +361,63 @@ def test_the_closed_form_kalman_algebra_matches_the_matrix_forms(loc):
                     assert va == vb, (f, a, b)
         n += len(touches)
     assert n > 400
+
+
+def test_the_written_out_three_model_imm_is_the_general_one_to_the_bit():
+    """_imm3 (the stock moving/smooth/held IMM, the mixing unrolled) against the
+    general loop (_imm_any) on the same tracks: every state and probability equal."""
+    import copy
+
+    rng = np.random.default_rng(4)
+    fast, ref = Tracker(TrackerConfig()), Tracker(TrackerConfig())
+    ref._imm = ref._imm_any  # the general path for every step
+    idx = 0
+    for k in range(400):
+        idx += int(rng.integers(50, 900))
+        x, y = 50 + 30 * math.sin(k / 17) + rng.normal(0, 1), 50 + 20 * math.cos(k / 23) + rng.normal(0, 1)
+        cov = (rng.uniform(0.5, 9.0), rng.uniform(-0.3, 0.3), rng.uniform(0.5, 9.0))
+        a = fast.update(idx, 10000.0, x, y, cov)
+        b = ref.update(idx, 10000.0, x, y, cov)
+        assert a == b
+        for ta, tb in zip(fast.state.tracks, ref.state.tracks):
+            assert (ta.x, ta.P, ta.mu, ta.models) == (tb.x, tb.P, tb.mu, tb.models)
+    assert fast.flush(10000.0) == ref.flush(10000.0)
+    assert fast.state.confirmed > 0
+    # two models (no smooth one) take the general path
+    two = Tracker(TrackerConfig(smooth_accel=0.0))
+    two.update(100, 10000.0, 50.0, 50.0, (1.0, 0.0, 1.0))
+    two.update(300, 10000.0, 50.5, 50.2, (1.0, 0.0, 1.0))
+    assert len(two.state.tracks[0].mu) == 2 and abs(sum(two.state.tracks[0].mu) - 1) < 1e-12
+    assert copy.deepcopy(fast.state) is not None
+
+
+@settings(max_examples=200, deadline=None)
+@given(rate=st.floats(0.0, 400.0, allow_nan=False), hint=st.one_of(st.none(), st.floats(0.0, 5000.0)))
+def test_the_rate_speed_scalar_interpolation_is_numpys(rate, hint):
+    from bioai2d.locate.speed import RateSpeed
+    from bioai2d.sensor.profile import default_profile
+
+    rs = RateSpeed.from_profile(default_profile())
+    v, r, k = rs._grid()
+    got = rs.branches(rate)
+    if rate > 0 and rate < r[k]:
+        assert got == (float(np.interp(rate, r[: k + 1], v[: k + 1])), float(np.interp(rate, r[k:][::-1], v[k:][::-1])))
+    for xp in (r[: k + 1], r[k:][::-1]):  # at the nodes too
+        j = int(len(xp) * min(rate / 400.0, 0.999))
+        from bioai2d.locate.speed import _interp
+
+        assert _interp(float(xp[j]), xp.tolist(), v[: len(xp)].tolist()) == float(np.interp(xp[j], xp, v[: len(xp)]))
+    rs.speed(rate, hint)
+
+
+def test_the_stage_messages_are_the_constructors():
+    from bioai2d.messages import new_track
+
+    kw = dict(index=12, rate=10000.0, id=3, x=1.5, y=2.5, vx=-0.0, vy=1e-300, speed=3.0, rate_speed=4.0,
+              pulse_rate=5.0, n=7, sigma=0.25, ended=True, held=False)
+    a, b = new_track(**kw), Track(**kw)
+    assert a == b and hash(a) == hash(b) and repr(a) == repr(b) and type(a) is Track
+    from dataclasses import FrozenInstanceError
+
+    with pytest.raises(FrozenInstanceError):
+        a.x = 2.0  # still frozen

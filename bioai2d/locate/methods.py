@@ -66,6 +66,7 @@ from typing import Literal
 import numpy as np
 
 from ..errors import ConfigError
+from . import cache
 from .model import AxisCurve, ForwardModel, approx_curves, centre_line, inverse_ratios, sum_ratios
 
 OK, NON_FINITE, TOO_SMALL, SIGN_MIXED, SATURATED = 0, 1, 2, 3, 4
@@ -86,7 +87,12 @@ SANE = 1e6
 
 
 def flag_names(bits: int) -> tuple[str, ...]:
+    if 0 <= bits < len(_FLAG_NAMES):
+        return _FLAG_NAMES[bits]
     return tuple(name for bit, name in FLAGS if bits & bit)
+
+
+_FLAG_NAMES = tuple(tuple(name for bit, name in FLAGS if b & bit) for b in range(32))
 
 
 @dataclass(frozen=True)
@@ -168,26 +174,24 @@ class IsolineTable:
         self.model = model
         self.n = n
         W, H = model.width, model.height
-        g = 201
-        X, Y = np.meshgrid(np.linspace(0, W, g), np.linspace(0, H, g), indexing="ij")
-        rx, ry = model.ratios(X, Y)
-        q = np.linspace(0.0, 1.0, 1001)
-        self.curves = (AxisCurve.make(np.quantile(rx, q), q * W), AxisCurve.make(np.quantile(ry, q), q * H))
         self.u0, self.u1 = -margin * W, (1 + margin) * W
         self.v0, self.v1 = -margin * H, (1 + margin) * H
         self.hu = (self.u1 - self.u0) / (n - 1)
         self.hv = (self.v1 - self.v0) / (n - 1)
-        U, V = np.meshgrid(np.linspace(self.u0, self.u1, n), np.linspace(self.v0, self.v1, n), indexing="ij")
-        cx, cy = self.curves
-        R = np.column_stack([_curve_inverse(cx, U.ravel()), _curve_inverse(cy, V.ravel())])
-        # start each node at the nearest sampled pad point in ratio space, then Gauss-Newton
-        from scipy.spatial import cKDTree
-
-        _, k = cKDTree(np.column_stack([rx.ravel(), ry.ravel()])).query(R)
-        px, py, d, G = _invert_ratios(model, R, X.ravel()[k], Y.ravel()[k])
-        self.table = np.stack([px, py, d, G[:, 0, 0], G[:, 0, 1], G[:, 1, 0], G[:, 1, 1]], axis=-1)
-        self.table = self.table.reshape(n, n, 7)
+        # ~0.5-1 s of CPU to build (the Gauss-Newton over n^2 nodes): kept in the
+        # disk cache under the model's digest (bioai2d.locate.cache), same bits
+        build = lambda: self._build(model, n)  # noqa: E731
+        base = getattr(model, "digest", None)
+        if base is None:
+            got = build()
+        else:
+            key = cache.digest("isoline", [base, repr((n, float(margin)))],
+                               ["bioai2d.locate.methods", "bioai2d.locate.model"])
+            got = cache.cached_arrays("isoline", key, build, check=lambda a: _table_ok(a, n), keep=16)
+        self.curves = (AxisCurve(got["rx_r"], got["rx_pos"]), AxisCurve(got["ry_r"], got["ry_pos"]))
+        self.table = np.ascontiguousarray(got["table"])
         self.table.setflags(write=False)
+        cx, cy = self.curves
         # (for the one-pulse path, :func:`_lookup_one`: per axis the curve as Python
         # lists, with its node positions and slopes already in table steps, and
         # buckets over the ratio giving each one's first segment (a bisection of
@@ -205,6 +209,24 @@ class IsolineTable:
             axes.append((rl, [(p - lo) / h for p in c._pl], [s / h for s in c._sl], first.tolist(), rl[0], k,
                          float(nb), len(rl) - 2))
         self._scalar = (*axes[0], *axes[1], n - 1.0, n - 2, n, self._cells)
+
+    def _build(self, model: ForwardModel, n: int) -> dict[str, np.ndarray]:
+        """The curves (their ratios and positions) and the ``(n, n, 7)`` table."""
+        W, H = model.width, model.height
+        g = 201
+        X, Y = np.meshgrid(np.linspace(0, W, g), np.linspace(0, H, g), indexing="ij")
+        rx, ry = model.ratios(X, Y)
+        q = np.linspace(0.0, 1.0, 1001)
+        cx, cy = AxisCurve.make(np.quantile(rx, q), q * W), AxisCurve.make(np.quantile(ry, q), q * H)
+        U, V = np.meshgrid(np.linspace(self.u0, self.u1, n), np.linspace(self.v0, self.v1, n), indexing="ij")
+        R = np.column_stack([_curve_inverse(cx, U.ravel()), _curve_inverse(cy, V.ravel())])
+        # start each node at the nearest sampled pad point in ratio space, then Gauss-Newton
+        from scipy.spatial import cKDTree
+
+        _, k = cKDTree(np.column_stack([rx.ravel(), ry.ravel()])).query(R)
+        px, py, d, G = _invert_ratios(model, R, X.ravel()[k], Y.ravel()[k])
+        table = np.stack([px, py, d, G[:, 0, 0], G[:, 0, 1], G[:, 1, 0], G[:, 1, 1]], axis=-1)
+        return {"rx_r": cx.r, "rx_pos": cx.pos, "ry_r": cy.r, "ry_pos": cy.pos, "table": table.reshape(n, n, 7)}
 
     def lookup(self, rx, ry) -> np.ndarray:
         """(..., 7): x, y, distance outside the image (in ratio), dx/drx, dx/dry, dy/drx, dy/dry."""
@@ -255,6 +277,18 @@ class IsolineTable:
             cells.clear()
         cells[i * self.n + j] = c = tuple(out)
         return c
+
+
+def _table_ok(a: dict[str, np.ndarray], n: int) -> bool:
+    """A cached isoline table has the arrays a build gives (else it is rebuilt)."""
+    try:
+        curves = [a[k] for k in ("rx_r", "rx_pos", "ry_r", "ry_pos")]
+        t = a["table"]
+    except KeyError:
+        return False
+    return (t.shape == (n, n, 7) and t.dtype == np.float64 and bool(np.all(np.isfinite(t)))
+            and all(c.ndim == 1 and c.size >= 2 and c.size == curves[0].size and c.dtype == np.float64
+                    and bool(np.all(np.isfinite(c))) for c in curves))
 
 
 def _curve_inverse(c: AxisCurve, pos: np.ndarray) -> np.ndarray:
@@ -837,6 +871,9 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
     a0, a1, a2, a3 = float(a0), float(a1), float(a2), float(a3)
     if isinstance(sigma, (int, float)):
         s0 = s1 = s2 = s3 = float(sigma)
+    elif len(sigma) == 4:
+        s0, s1, s2, s3 = sigma
+        s0, s1, s2, s3 = float(s0), float(s1), float(s2), float(s3)
     else:
         sg = [float(v) for v in sigma]
         s0, s1, s2, s3 = sg * 4 if len(sg) == 1 else sg
@@ -868,10 +905,17 @@ def _one(L: TouchLocator, amplitudes, sigma, peak) -> Estimate:
     sat = None
     lim = L.saturation
     if lim is not None:
-        sat = [abs(a0) >= lim, abs(a1) >= lim, abs(a2) >= lim, abs(a3) >= lim]
+        q0, q1, q2, q3 = abs(a0) >= lim, abs(a1) >= lim, abs(a2) >= lim, abs(a3) >= lim
         if peak is not None and len(peak) == 4:
-            sat = [q or (math.isfinite(float(pk)) and abs(float(pk)) >= lim) for q, pk in zip(sat, peak)]
-        n_sat = sum(sat)
+            # (a peak sample at the rail counts too; a non-finite one does not)
+            p0, p1, p2, p3 = peak
+            p0, p1, p2, p3 = abs(float(p0)), abs(float(p1)), abs(float(p2)), abs(float(p3))
+            q0 = q0 or (lim <= p0 < math.inf)
+            q1 = q1 or (lim <= p1 < math.inf)
+            q2 = q2 or (lim <= p2 < math.inf)
+            q3 = q3 or (lim <= p3 < math.inf)
+        n_sat = q0 + q1 + q2 + q3
+        sat = [q0, q1, q2, q3]
         if n_sat > (1 if fitted else 0):
             return _NONE[SATURATED]
         if not n_sat:
@@ -1026,8 +1070,21 @@ def _lookup_one(T: IsolineTable, rx: float, ry: float):
             r0 + a * ra + b * (rb + a * rab), z0 + a * za + b * (zb + a * zab))
 
 
-def _eval_one(m: ForwardModel, x: float, y: float):
-    """(f, fx, fy) as lists of 4 at one point: :meth:`ForwardModel.evaluate` in Python."""
+def _cell_coefficients(m: ForwardModel, i: int, j: int) -> list:
+    """Cell (i, j)'s patch as 4 tuples (one per channel) of its 16 coefficients
+    ``c[p][q]`` (u^p v^q), row by row: converting them costs more than the
+    arithmetic, and touches come back to the same few cells, so some are kept."""
+    cache = m.__dict__.get("_cells")
+    if cache is None:
+        cache = m.__dict__["_cells"] = {}
+    elif len(cache) >= 4096:
+        cache.clear()
+    C = cache[i * m.nodes[1] + j] = [tuple(c) for c in m._coef[i, j].reshape(4, 16).tolist()]
+    return C
+
+
+def _patch(m: ForwardModel, x: float, y: float):
+    """The folded point's cell coefficients, (u, v) in it and d/dx, d/dy scales."""
     W, H = m.width, m.height
     x = x % (2 * W)
     y = y % (2 * H)
@@ -1038,89 +1095,111 @@ def _eval_one(m: ForwardModel, x: float, y: float):
         y, sy = 2 * H - y, -1.0
     nx, ny = m.nodes
     gx, gy = x / m.dx, y / m.dy
-    i = min(max(int(gx), 0), nx - 2)
-    j = min(max(int(gy), 0), ny - 2)
-    u, v = gx - i, gy - j
-    # the cell's coefficients as Python lists (converting them costs more than the
-    # arithmetic; touches come back to the same few cells, so keep some)
-    cache = m.__dict__.setdefault("_cells", {})
-    C = cache.get((i, j))
+    i = int(gx)
+    i = 0 if i < 0 else (nx - 2 if i > nx - 2 else i)
+    j = int(gy)
+    j = 0 if j < 0 else (ny - 2 if j > ny - 2 else j)
+    C = m.__dict__.get("_cells", _NO_CELLS).get(i * ny + j)
     if C is None:
-        if len(cache) >= 4096:
-            cache.clear()
-        C = cache[(i, j)] = m._coef[i, j].tolist()
-    kx, ky = sx / m.dx, sy / m.dy
-    f, fx, fy = [], [], []
-    for c in C:
-        cv = [r[0] + v * (r[1] + v * (r[2] + v * r[3])) for r in c]
-        dv = [r[1] + v * (2.0 * r[2] + 3.0 * v * r[3]) for r in c]
-        f.append(cv[0] + u * (cv[1] + u * (cv[2] + u * cv[3])))
-        fx.append((cv[1] + u * (2.0 * cv[2] + 3.0 * u * cv[3])) * kx)
-        fy.append((dv[0] + u * (dv[1] + u * (dv[2] + u * dv[3]))) * ky)
-    return f, fx, fy
+        C = _cell_coefficients(m, i, j)
+    return C, gx - i, gy - j, sx / m.dx, sy / m.dy
 
 
-def _solve3(Hm, g):
-    """Solve the symmetric 3x3 system by Cramer's rule (well conditioned here: damped)."""
-    (a, b, c), (_, e, f_), (_, _, i) = Hm
-    d_ = b
-    g_ = c
-    h = f_
-    det = a * (e * i - f_ * h) - b * (d_ * i - f_ * g_) + c * (d_ * h - e * g_)
-    if det == 0 or not math.isfinite(det):
-        return None
-    inv = [[(e * i - f_ * h) / det, (c * h - b * i) / det, (b * f_ - c * e) / det],
-           [(f_ * g_ - d_ * i) / det, (a * i - c * g_) / det, (c * d_ - a * f_) / det],
-           [(d_ * h - e * g_) / det, (b * g_ - a * h) / det, (a * e - b * d_) / det]]
-    if g is None:
-        return inv
-    return [inv[r][0] * g[0] + inv[r][1] * g[1] + inv[r][2] * g[2] for r in range(3)]
+_NO_CELLS: dict = {}
 
 
-def _normal(b, w, A, f, fx, fy):
-    """(H, g, cost): Gauss-Newton's normal equations for (x, y, A)."""
-    h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = cost = 0.0
-    for k in range(4):
-        wk = w[k]
-        fk = f[k]
-        r = b[k] - A * fk
-        jx = A * fx[k]
-        jy = A * fy[k]
-        wr = wk * r
-        cost += wr * r
-        g0 += wr * jx
-        g1 += wr * jy
-        g2 += wr * fk
-        wx = wk * jx
-        wy = wk * jy
-        h00 += wx * jx
-        h01 += wx * jy
-        h02 += wx * fk
-        h11 += wy * jy
-        h12 += wy * fk
-        h22 += wk * fk * fk
-    return [[h00, h01, h02], [h01, h11, h12], [h02, h12, h22]], [g0, g1, g2], cost
+def _gauss_newton_at(m: ForwardModel, x: float, y: float, b, w, wb):
+    """At one point: the pulse size A fitted (weighted least squares) and Gauss-Newton's
+    normal equations for (x, y, A): ``(A, h00, h01, h02, h11, h12, h22, g0, g1, g2, cost)``.
 
-
-def _amp(b, w, f):
-    num = sum(wk * bk * fk for wk, bk, fk in zip(w, b, f))
-    den = sum(wk * fk * fk for wk, fk in zip(w, f))
-    return num / den if den > 0 else 0.0
+    The model's evaluation (:meth:`ForwardModel.evaluate`: per channel the bicubic
+    patch by Horner in v, then in u) and the sums over the four channels
+    written out: this is the ml locator's inner loop (two or three calls a pulse),
+    where every list, call and index showed. The arithmetic is that of the loop
+    form it replaced, term for term and in the same order, so the same bits (``wb``
+    is ``w * b``, the numerator's first product)."""
+    C, u, v, kx, ky = _patch(m, x, y)
+    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[0]
+    a0 = r00 + v * (r01 + v * (r02 + v * r03))
+    a1 = r10 + v * (r11 + v * (r12 + v * r13))
+    a2 = r20 + v * (r21 + v * (r22 + v * r23))
+    a3 = r30 + v * (r31 + v * (r32 + v * r33))
+    f0 = a0 + u * (a1 + u * (a2 + u * a3))
+    x0 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
+    y0 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
+          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
+    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[1]
+    a0 = r00 + v * (r01 + v * (r02 + v * r03))
+    a1 = r10 + v * (r11 + v * (r12 + v * r13))
+    a2 = r20 + v * (r21 + v * (r22 + v * r23))
+    a3 = r30 + v * (r31 + v * (r32 + v * r33))
+    f1 = a0 + u * (a1 + u * (a2 + u * a3))
+    x1 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
+    y1 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
+          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
+    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[2]
+    a0 = r00 + v * (r01 + v * (r02 + v * r03))
+    a1 = r10 + v * (r11 + v * (r12 + v * r13))
+    a2 = r20 + v * (r21 + v * (r22 + v * r23))
+    a3 = r30 + v * (r31 + v * (r32 + v * r33))
+    f2 = a0 + u * (a1 + u * (a2 + u * a3))
+    x2 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
+    y2 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
+          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
+    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[3]
+    a0 = r00 + v * (r01 + v * (r02 + v * r03))
+    a1 = r10 + v * (r11 + v * (r12 + v * r13))
+    a2 = r20 + v * (r21 + v * (r22 + v * r23))
+    a3 = r30 + v * (r31 + v * (r32 + v * r33))
+    f3 = a0 + u * (a1 + u * (a2 + u * a3))
+    x3 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
+    y3 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
+          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
+    b0, b1, b2, b3 = b
+    w0, w1, w2, w3 = w
+    q0, q1, q2, q3 = w0 * f0, w1 * f1, w2 * f2, w3 * f3
+    # the pulse size: sum w b f / sum w f^2 (as sum() adds: from 0.0, in channel order)
+    num = 0.0 + wb[0] * f0 + wb[1] * f1 + wb[2] * f2 + wb[3] * f3
+    den = 0.0 + q0 * f0 + q1 * f1 + q2 * f2 + q3 * f3
+    A = num / den if den > 0 else 0.0
+    # per channel: residual r, Jacobian (A fx, A fy, f), weighted
+    r0, r1, r2, r3 = b0 - A * f0, b1 - A * f1, b2 - A * f2, b3 - A * f3
+    jx0, jx1, jx2, jx3 = A * x0, A * x1, A * x2, A * x3
+    jy0, jy1, jy2, jy3 = A * y0, A * y1, A * y2, A * y3
+    e0, e1, e2, e3 = w0 * r0, w1 * r1, w2 * r2, w3 * r3
+    u0, u1, u2, u3 = w0 * jx0, w1 * jx1, w2 * jx2, w3 * jx3
+    v0, v1, v2, v3 = w0 * jy0, w1 * jy1, w2 * jy2, w3 * jy3
+    return (A,
+            0.0 + u0 * jx0 + u1 * jx1 + u2 * jx2 + u3 * jx3,
+            0.0 + u0 * jy0 + u1 * jy1 + u2 * jy2 + u3 * jy3,
+            0.0 + u0 * f0 + u1 * f1 + u2 * f2 + u3 * f3,
+            0.0 + v0 * jy0 + v1 * jy1 + v2 * jy2 + v3 * jy3,
+            0.0 + v0 * f0 + v1 * f1 + v2 * f2 + v3 * f3,
+            0.0 + q0 * f0 + q1 * f1 + q2 * f2 + q3 * f3,
+            0.0 + e0 * jx0 + e1 * jx1 + e2 * jx2 + e3 * jx3,
+            0.0 + e0 * jy0 + e1 * jy1 + e2 * jy2 + e3 * jy3,
+            0.0 + e0 * f0 + e1 * f1 + e2 * f2 + e3 * f3,
+            0.0 + e0 * r0 + e1 * r1 + e2 * r2 + e3 * r3)
 
 
 def _ml_one(L: TouchLocator, b, w, x, y, tol: float):
+    """Gauss-Newton with step halving on (x, y, A) for one pulse; the symmetric 3x3
+    systems solved by Cramer's rule (well conditioned here: damped), of which only
+    the position rows are needed (the step) and the position block (the covariance)."""
     m = L.model
-    f, fx, fy = _eval_one(m, x, y)
-    A = _amp(b, w, f)
-    Hm, g, cost = _normal(b, w, A, f, fx, fy)
+    wb = (w[0] * b[0], w[1] * b[1], w[2] * b[2], w[3] * b[3])
+    A, h00, h01, h02, h11, h12, h22, g0, g1, g2, cost = _gauss_newton_at(m, x, y, b, w, wb)
+    hypot = math.hypot
     for _ in range(L.iterations):
-        tr = Hm[0][0] + Hm[1][1] + Hm[2][2]
-        Hd = [[Hm[p][q] + (1e-12 * tr if p == q else 0.0) for q in range(3)] for p in range(3)]
-        d = _solve3(Hd, g)
-        if d is None:
+        e = 1e-12 * (h00 + h11 + h22)
+        a, bb, c, ee, f_, i = h00 + e, h01 + 0.0, h02 + 0.0, h11 + e, h12 + 0.0, h22 + e
+        m00 = ee * i - f_ * f_
+        det = a * m00 - bb * (bb * i - f_ * c) + c * (bb * f_ - ee * c)
+        if det == 0 or not math.isfinite(det):
             break
-        sx_, sy_ = d[0], d[1]
-        sl = math.hypot(sx_, sy_)
+        sx_ = (m00 / det) * g0 + ((c * f_ - bb * i) / det) * g1 + ((bb * f_ - c * ee) / det) * g2
+        sy_ = ((f_ * c - bb * i) / det) * g0 + ((a * i - c * c) / det) * g1 + ((c * bb - a * f_) / det) * g2
+        sl = hypot(sx_, sy_)
         if sl < tol:
             break  # converged: the step would not move it measurably
         if sl > 10.0:
@@ -1128,15 +1207,14 @@ def _ml_one(L: TouchLocator, b, w, x, y, tol: float):
         accepted = False
         for _h in range(4):
             xn, yn = x + sx_, y + sy_
-            fn, fxn, fyn = _eval_one(m, xn, yn)
-            An = _amp(b, w, fn)
-            Hn, gn, cn = _normal(b, w, An, fn, fxn, fyn)
-            if cn <= cost:
-                x, y, f, fx, fy, A, Hm, g, cost = xn, yn, fn, fxn, fyn, An, Hn, gn, cn
+            got = _gauss_newton_at(m, xn, yn, b, w, wb)
+            if got[10] <= cost:
+                x, y = xn, yn
+                A, h00, h01, h02, h11, h12, h22, g0, g1, g2, cost = got
                 accepted = True
                 break
             sx_, sy_ = sx_ * 0.5, sy_ * 0.5
-        if not accepted or math.hypot(sx_, sy_) < tol:
+        if not accepted or hypot(sx_, sy_) < tol:
             break
     W, H = m.width, m.height
     if not (0.0 <= x <= W and 0.0 <= y <= H):
@@ -1144,12 +1222,11 @@ def _ml_one(L: TouchLocator, b, w, x, y, tol: float):
         y = y % (2 * H)
         x = 2 * W - x if x > W else x
         y = 2 * H - y if y > H else y
-        f, fx, fy = _eval_one(m, x, y)
-        A = _amp(b, w, f)
-        Hm, _, cost = _normal(b, w, A, f, fx, fy)
-    tr = Hm[0][0] + Hm[1][1] + Hm[2][2]
-    Hm = [[Hm[p][q] + (1e-15 * tr if p == q else 0.0) for q in range(3)] for p in range(3)]
-    C = _solve3(Hm, None)
-    if C is None:
+        A, h00, h01, h02, h11, h12, h22, _, _, _, cost = _gauss_newton_at(m, x, y, b, w, wb)
+    e = 1e-15 * (h00 + h11 + h22)
+    a, bb, c, ee, f_, i = h00 + e, h01 + 0.0, h02 + 0.0, h11 + e, h12 + 0.0, h22 + e
+    m00 = ee * i - f_ * f_
+    det = a * m00 - bb * (bb * i - f_ * c) + c * (bb * f_ - ee * c)
+    if det == 0 or not math.isfinite(det):
         return x, y, A, (float("inf"),) * 3, cost
-    return x, y, A, (C[0][0], C[0][1], C[1][1]), cost
+    return x, y, A, (m00 / det, (c * f_ - bb * i) / det, (a * i - c * c) / det), cost

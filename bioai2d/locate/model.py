@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ConfigError
+from . import cache
 
 # Hermite basis: p(u) = [1, u, u^2, u^3] B [p0, p1, h p0', h p1']
 _B = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [-3.0, 3.0, -2.0, -1.0], [2.0, -2.0, 1.0, 1.0]])
@@ -79,6 +80,22 @@ class ForwardModel:
         self.table.setflags(write=False)
         # how close to an electrode R_ex stops being negligible (see electrode_radius)
         self.near_radius = float(near_radius) if near_radius is not None else 2.0 * max(self.dx, self.dy)
+        # Everything derived from the table (the patches here, a locator's isoline
+        # table) is a function of these bytes: the key of their disk cache
+        self.digest = cache.digest("model", [F.tobytes(), repr((F.shape, self.width, self.height))],
+                                   ["bioai2d.locate.model"])
+        shape = (nx - 1, ny - 1, 4, 4, 4)
+        got = cache.cached_arrays(
+            "model", self.digest, lambda: {"coef": self._patches(F)},
+            check=lambda a: a.get("coef") is not None and a["coef"].shape == shape and a["coef"].dtype == np.float64
+            and bool(np.all(np.isfinite(a["coef"]))), keep=6)
+        self._coef = np.ascontiguousarray(got["coef"])
+        self._coef.setflags(write=False)
+
+    def _patches(self, F: np.ndarray) -> np.ndarray:
+        """The bicubic Hermite coefficients ``(nx - 1, ny - 1, 4, 4, 4)`` of the table
+        (cached on disk by :mod:`bioai2d.locate.cache`: ~0.2 s with scipy's import)."""
+        nx, ny = self.nodes
         Fx = _mirror_derivative(F, self.dx, 0)
         Fy = _mirror_derivative(F, self.dy, 1)
         Fxy = _mirror_derivative(Fy, self.dx, 0)
@@ -93,14 +110,13 @@ class ForwardModel:
                 K[:, :, :, 2 + a, b] = Fx[sl] * hx
                 K[:, :, :, 2 + a, 2 + b] = Fxy[sl] * hx * hy
         # p(u, v) = sum_pq C[p, q] u^p v^q
-        self._coef = np.ascontiguousarray(np.einsum("ab,ijkbc,dc->ijkad", _B, K, _B))
-        self._coef.setflags(write=False)
+        return np.ascontiguousarray(np.einsum("ab,ijkbc,dc->ijkad", _B, K, _B))
 
     # ------------------------------------------------------------ building
     @classmethod
     def from_film(cls, film, name: str = "") -> "ForwardModel":
         return cls(film.node_fractions, film.width, film.height, film.electrodes, name=name or "film",
-                   near_radius=electrode_radius(film))
+                   near_radius=_cached_electrode_radius(film))
 
     def with_table(self, fractions: np.ndarray, name: str) -> "ForwardModel":
         """The same pad with another fraction table (a calibration's)."""
@@ -211,6 +227,24 @@ def electrode_radius(film, share: float = 0.01, min_nodes: float = 2.0) -> float
         if far.size:
             radius = max(radius, float(np.hypot(ix[far[-1]] * film.dx - ex, iy[far[-1]] * film.dy - ey)) + step)
     return radius
+
+
+def _cached_electrode_radius(film) -> float:
+    """:func:`electrode_radius` through the disk cache (four film solves, ~0.1-0.2 s of
+    every start-up), keyed by everything the film is made of and its fractions."""
+    try:
+        th = getattr(film, "thickness", None)
+        parts = [repr((film.width, film.height, tuple(film.nodes), film.sheet_resistance, film.r_ex)),
+                 np.ascontiguousarray(film.electrodes, dtype=np.float64).tobytes(),
+                 b"uniform" if th is None else np.ascontiguousarray(th, dtype=np.float64).tobytes(),
+                 np.ascontiguousarray(film.node_fractions, dtype=np.float64).tobytes()]
+    except (AttributeError, TypeError, ValueError):  # (not a bioai2d Film: no key, no cache)
+        return electrode_radius(film)
+    key = cache.digest("radius", parts, ["bioai2d.locate.model", "bioai2d.sensor.film"])
+    got = cache.cached_arrays("radius", key, lambda: {"radius": np.array(electrode_radius(film))},
+                              check=lambda a: a.get("radius") is not None and a["radius"].shape == ()
+                              and bool(np.isfinite(a["radius"])), keep=16)
+    return float(got["radius"])
 
 
 _MODELS: dict[int, tuple[object, ForwardModel]] = {}

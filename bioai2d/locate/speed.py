@@ -25,10 +25,10 @@ optimum is 1-10 cm/s). A rate above the curve's maximum maps to the optimum.
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq
 from scipy.special import ndtr
 
 
@@ -48,6 +48,8 @@ class RateSpeed:
     @property
     def u_star(self) -> float:
         ff = self.fire_fraction
+        from scipy.optimize import brentq  # here: importing scipy.optimize costs ~0.2 s of start-up
+
         return brentq(lambda u: 1.0 - (1.0 + u) * math.exp(-u) - ff, 1e-9, 100.0)
 
     def rate(self, v) -> np.ndarray:
@@ -81,10 +83,28 @@ class RateSpeed:
             return 0.0, float(v[-1])
         if rate >= r[k]:
             return float(v[k]), float(v[k])
+        sides = self._sides()
+        if sides is not None:  # (the tracker asks once a touch: np.interp on a scalar was ~5 us)
+            (rs, vs), (rf, vf) = sides
+            return _interp(float(rate), rs, vs), _interp(float(rate), rf, vf)
         slow = float(np.interp(rate, r[: k + 1], v[: k + 1]))
         # the falling side, reversed so the rates increase
         fast = float(np.interp(rate, r[k:][::-1], v[k:][::-1]))
         return slow, fast
+
+    def _sides(self):
+        """The two branches as Python lists (rates increasing) for :func:`_interp`, or
+        None if a side is not monotone (then np.interp decides, as it always did)."""
+        got = self.__dict__.get("_s", False)
+        if got is False:
+            v, r, k = self._grid()
+            rs, vs = r[: k + 1], v[: k + 1]
+            rf, vf = r[k:][::-1], v[k:][::-1]
+            got = None
+            if np.all(np.diff(rs) >= 0) and np.all(np.diff(rf) >= 0):
+                got = ((rs.tolist(), vs.tolist()), (rf.tolist(), vf.tolist()))
+            object.__setattr__(self, "_s", got)
+        return got
 
     def speed(self, rate: float, hint: float | None = None) -> float:
         """The speed for a measured rate; ``hint`` (e.g. the track's speed) picks the branch."""
@@ -95,3 +115,26 @@ class RateSpeed:
         dl = abs(math.log(max(hint, 1e-3) / max(slow, 1e-3)))
         df = abs(math.log(max(hint, 1e-3) / max(fast, 1e-3)))
         return slow if dl <= df else fast
+
+
+def _interp(x: float, xp: list, fp: list) -> float:
+    """``float(np.interp(x, xp, fp))`` for one finite ``x`` and a non-decreasing ``xp``
+    (numpy's compiled loop, step by step: the ends held, a node's own value at a
+    node, else ``slope * (x - xp[j]) + fp[j]``), in Python floats."""
+    n = len(xp)
+    if x < xp[0]:
+        return fp[0]
+    if x >= xp[-1]:
+        return fp[-1]
+    j = bisect_right(xp, x) - 1  # xp[j] <= x < xp[j + 1]
+    if xp[j] == x:
+        return fp[j]
+    if j >= n - 1:
+        return fp[-1]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    y = slope * (x - xp[j]) + fp[j]
+    if y != y:  # (NaN: numpy's second try, from the right node)
+        y = slope * (x - xp[j + 1]) + fp[j + 1]
+        if y != y and fp[j] == fp[j + 1]:
+            y = fp[j]
+    return y

@@ -227,6 +227,9 @@ class TrackUpdate:
     held: bool = False
 
 
+_new = object.__new__
+
+
 @dataclass(frozen=True)
 class SwipeEvent:
     id: int
@@ -282,6 +285,13 @@ class Tracker:
         ``accel``; smooth: the same at ``smooth_accel``, if > 0; held: the
         position alone), update each with the touch, then reweigh the models
         by their innovations' likelihoods and combine them."""
+        if len(t.mu) == 3:
+            self._imm3(t, dt, z0, z1, R)
+        else:
+            self._imm_any(t, dt, z0, z1, R)
+
+    def _imm_any(self, t: Track, dt: float, z0: float, z1: float, R) -> None:
+        """:meth:`_imm` for any number of models (two without the smooth one)."""
         cfg = self.config
         r00, r01, r11 = R
         mu = t.mu
@@ -314,6 +324,68 @@ class Tracker:
         for v in w:
             tot += v
         t.mu = [v / tot for v in w] if tot > 0 and math.isfinite(tot) else c
+        t.models = models
+        t.x, t.P = _combine(t.mu, models)
+
+    def _imm3(self, t: Track, dt: float, z0: float, z1: float, R) -> None:
+        """:meth:`_imm` for the stock three models (moving, smooth, held), the
+        mixing written out: the models' states unpacked once for the three
+        mixtures instead of walked by :func:`_mix` three times (the IMM was half of
+        the tracker's time). The same arithmetic in the same order (sums from 0.0,
+        model by model), so the same bits (tests compare it with :meth:`_imm_any`)."""
+        cfg = self.config
+        r00, r01, r11 = R
+        m0, m1, m2 = t.mu
+        stay = self.STAY
+        move = (1 - stay) / 2
+        # c_j = sum_i Pi_ij mu_i: the predicted model probabilities
+        c0 = 0.0 + stay * m0 + move * m1 + move * m2
+        c1 = 0.0 + move * m0 + stay * m1 + move * m2
+        c2 = 0.0 + move * m0 + move * m1 + stay * m2
+        (xa, Pa), (xb, Pb), (xc, Pc) = t.models
+        a0, a1, a2, a3 = xa
+        b0, b1, b2, b3 = xb
+        e0, e1, e2, e3 = xc
+        A00, A01, A02, A03, A11, A12, A13, A22, A23, A33 = Pa
+        B00, B01, B02, B03, B11, B12, B13, B22, B23, B33 = Pb
+        C00, C01, C02, C03, C11, C12, C13, C22, C23, C33 = Pc
+        models = []
+        like = []
+        for j in (0, 1, 2):
+            cj = max((c0, c1, c2)[j], 1e-300)
+            # mu_{i|j} = Pi_ij mu_i / c_j
+            wa = (stay if j == 0 else move) * m0 / cj
+            wb = (stay if j == 1 else move) * m1 / cj
+            wc = (stay if j == 2 else move) * m2 / cj
+            x0 = 0.0 + wa * a0 + wb * b0 + wc * e0
+            x1 = 0.0 + wa * a1 + wb * b1 + wc * e1
+            x2 = 0.0 + wa * a2 + wb * b2 + wc * e2
+            x3 = 0.0 + wa * a3 + wb * b3 + wc * e3
+            da0, da1, da2, da3 = a0 - x0, a1 - x1, a2 - x2, a3 - x3
+            db0, db1, db2, db3 = b0 - x0, b1 - x1, b2 - x2, b3 - x3
+            dc0, dc1, dc2, dc3 = e0 - x0, e1 - x1, e2 - x2, e3 - x3
+            P0 = (0.0 + wa * (A00 + da0 * da0) + wb * (B00 + db0 * db0) + wc * (C00 + dc0 * dc0),
+                  0.0 + wa * (A01 + da0 * da1) + wb * (B01 + db0 * db1) + wc * (C01 + dc0 * dc1),
+                  0.0 + wa * (A02 + da0 * da2) + wb * (B02 + db0 * db2) + wc * (C02 + dc0 * dc2),
+                  0.0 + wa * (A03 + da0 * da3) + wb * (B03 + db0 * db3) + wc * (C03 + dc0 * dc3),
+                  0.0 + wa * (A11 + da1 * da1) + wb * (B11 + db1 * db1) + wc * (C11 + dc1 * dc1),
+                  0.0 + wa * (A12 + da1 * da2) + wb * (B12 + db1 * db2) + wc * (C12 + dc1 * dc2),
+                  0.0 + wa * (A13 + da1 * da3) + wb * (B13 + db1 * db3) + wc * (C13 + dc1 * dc3),
+                  0.0 + wa * (A22 + da2 * da2) + wb * (B22 + db2 * db2) + wc * (C22 + dc2 * dc2),
+                  0.0 + wa * (A23 + da2 * da3) + wb * (B23 + db2 * db3) + wc * (C23 + dc2 * dc3),
+                  0.0 + wa * (A33 + da3 * da3) + wb * (B33 + db3 * db3) + wc * (C33 + dc3 * dc3))
+            if j == 2:
+                xp, Pp = _predict_held((x0, x1, x2, x3), P0, dt, self.HOLD_Q)
+            else:
+                q = cfg.accel ** 2 if j == 0 else cfg.smooth_accel ** 2
+                xp, Pp = _predict_cv((x0, x1, x2, x3), P0, dt, q)
+            xn, Pn, lj = _kf_update(xp, Pp, z0, z1, r00, r01, r11)
+            models.append((xn, Pn))
+            like.append(lj)
+        l0, l1, l2 = like
+        w0, w1, w2 = c0 * l0, c1 * l1, c2 * l2
+        tot = 0.0 + w0 + w1 + w2
+        t.mu = [w0 / tot, w1 / tot, w2 / tot] if tot > 0 and math.isfinite(tot) else [c0, c1, c2]
         t.models = models
         t.x, t.P = _combine(t.mu, models)
 
@@ -356,7 +428,11 @@ class Tracker:
                                                                or (held and t.stack[2] >= 2)):
             px, py, c = t.stack[3]
             sigma = math.sqrt(max(c[0] + c[2], 0.0) / 2)
-        return TrackUpdate(t.id, index, px, py, vx, vy, speed, rate_speed, rate_hz, t.n, sigma, ended, held)
+        # (TrackUpdate(...) without the frozen dataclass's per-field object.__setattr__)
+        u = _new(TrackUpdate)
+        u.__dict__.update(id=t.id, index=index, x=px, y=py, vx=vx, vy=vy, speed=speed, rate_speed=rate_speed,
+                          rate=rate_hz, n=t.n, sigma=sigma, ended=ended, held=held)
+        return u
 
     @staticmethod
     def _pulse(amps, noise):
