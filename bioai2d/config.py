@@ -129,6 +129,10 @@ class RuntimeOptions(_Strict):
     #: change their output while the signal is quiet (the spike detector's
     #: noise correlations); off only to measure what it saves (``bioai2d bench``).
     gate: bool = True
+    #: Fusion: run a transform fed by one producer inline in that producer's
+    #: task instead of through a queue (bioai2d/runtime/engine.py); off only to
+    #: measure what it saves (``bioai2d bench``).
+    fuse: bool = True
     #: Watch the config file and hot-reload when it changes (SIGHUP always works).
     watch: bool = True
     watch_interval: float = Field(default=1.0, gt=0)

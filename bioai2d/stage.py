@@ -195,3 +195,11 @@ class Sink(Stage):
     #: Whether this sink wants the runtime's ``status`` topic delivered
     #: (a class default an instance may override from its params).
     wants_status: bool = False
+
+    #: ``consume()`` never waits: it only hands the message on (the websocket
+    #: sink queues a frame per client). The runtime then calls it right in the
+    #: producer's task instead of queueing for the sink's own (fusion, see
+    #: bioai2d/runtime/engine.py): one task switch less per message, and the
+    #: message is handed on before the producer's other consumers run. A
+    #: consume that does wait is still correct, but holds up its producer.
+    nonblocking: ClassVar[bool] = False

@@ -183,6 +183,9 @@ class WebsocketSink(Sink):
     inputs: ClassVar[dict[str, type[Message]]] = {"events": Message}
     outputs: ClassVar[dict[str, type[Message]]] = {}
     wants_status: ClassVar[bool] = True
+    # consume() only queues frames (each client's writer task does the I/O):
+    # the runtime may call it in the producer's task (bioai2d.stage.Sink.nonblocking).
+    nonblocking: ClassVar[bool] = True
 
     class Params(StageParams):
         host: str = Field("127.0.0.1", description="address to bind; the default is loopback only")

@@ -19,7 +19,8 @@ recording (looping), a websocket client subscribed; CPU time from
 /proc/PID/stat over ``seconds`` after a warm-up, so CPU per second of
 signal, and the peak RSS (VmHWM). Also the robot_dog scene with the client
 subscribed to ``touch`` only, demand pruning on and off (on, the classifier
-idles), and activity gating on and off.
+idles), activity gating on and off, and both scenes idle with the runtime's
+fusion off (``runtime: {fuse: false}``: every stage behind its own queue).
 """
 
 from __future__ import annotations
@@ -43,30 +44,70 @@ import numpy as np
 from .common import load_average, quiet_logs, recordings, scene_path, table
 
 #: The websocket client, run in its own process: prints "ready" once
-#: subscribed, then one "MONOTONIC_TIME JSON" line per event.
+#: subscribed, then notes one "MONOTONIC_TIME JSON" line per event. One thread
+#: on a blocking socket (websockets' sans-I/O protocol), so that the time noted
+#: is when the frame reached the client: the library's sync client reads in a
+#: background thread and hands each message over to the caller's thread, two
+#: thread wake-ups (and GIL handovers) per frame, which on the loaded 2-core
+#: development machine added ~0.3 ms at p50 to what was measured (websocket
+#: send -> client: 0.5-0.7 ms with it, 0.3-0.4 ms with this one).
 CLIENT = r"""
-import json, os, sys, time
-from websockets.sync.client import connect
+import json, os, socket, sys, time
+from websockets.client import ClientProtocol
+from websockets.frames import Opcode
+from websockets.http11 import Response
+from websockets.uri import parse_uri
 url, topics, out, stop = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3], sys.argv[4]
-def session(ws):
-    ws.recv()  # hello
-    ws.send(json.dumps({"op": "subscribe", "topics": topics}))
-    while json.loads(ws.recv()).get("op") != "subscribed":
-        pass
-    print("ready", flush=True)
+def session(sock):
+    proto = ClientProtocol(parse_uri(url), max_size=None)
+    proto.send_request(proto.connect())
+    def flush():
+        data = b"".join(proto.data_to_send())
+        if data:
+            sock.sendall(data)
+    flush()
+    state = {"ready": False}
     lines = []  # kept in memory: writing to a pipe nobody reads could stall the client
-    while not os.path.exists(stop):
+    sock.settimeout(0.2)
+    while True:
         try:
-            m = ws.recv(timeout=0.2)
-        except TimeoutError:
+            data = sock.recv(1 << 16)
+        except socket.timeout:
+            if os.path.exists(stop):
+                break
             continue
-        lines.append(f"{time.monotonic()!r} {m}")
+        t = time.monotonic()
+        if not data:
+            break
+        proto.receive_data(data)
+        for ev in proto.events_received():
+            if isinstance(ev, Response):
+                if ev.status_code != 101:
+                    raise OSError("handshake refused")
+                continue
+            if ev.opcode != Opcode.TEXT:
+                continue  # pings are answered by the protocol (flush below)
+            text = ev.data.decode()
+            if not state["ready"]:
+                msg = json.loads(text)
+                if msg.get("op") == "hello":
+                    proto.send_text(json.dumps({"op": "subscribe", "topics": topics}).encode())
+                elif msg.get("op") == "subscribed":
+                    state["ready"] = True
+                    print("ready", flush=True)
+                continue
+            lines.append(f"{t!r} {text}")
+        flush()
+        if state["ready"] and os.path.exists(stop):
+            break
     with open(out, "w") as f:
         f.write("\n".join(lines))
+u = parse_uri(url)
 for attempt in range(400):
     try:
-        with connect(url, open_timeout=5) as ws:
-            session(ws)
+        with socket.create_connection((u.host, u.port), timeout=5) as sock:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            session(sock)
         break
     except OSError:
         time.sleep(0.05)
@@ -154,7 +195,7 @@ def _register_paced() -> None:
     registry.register("_bench_paced", PacedSource)
 
 
-def _with_source(cfg, key: str, n: int, gate: bool = True):
+def _with_source(cfg, key: str, n: int, gate: bool = True, fuse: bool = True):
     from .. import registry
     from ..config import NodeSpec
     from ..stage import Source
@@ -163,7 +204,7 @@ def _with_source(cfg, key: str, n: int, gate: bool = True):
     src = next(s for s in cfg.nodes.values() if issubclass(s.cls, Source))
     nodes = dict(cfg.nodes)
     nodes[src.name] = NodeSpec(src.name, "_bench_paced", cls, cls.Params(key=key, block=n), src.line)
-    runtime = cfg.runtime.model_copy(update={"watch": False, "stats_interval": 0.0, "gate": gate})
+    runtime = cfg.runtime.model_copy(update={"watch": False, "stats_interval": 0.0, "gate": gate, "fuse": fuse})
     return dataclasses.replace(cfg, nodes=nodes, runtime=runtime)
 
 
@@ -214,12 +255,14 @@ async def _live(cfg, key: str, port: int, seconds: float, tmp: str) -> str:
 
 
 def bench_latency(scene: str = "touchpad", blocks_ms=(1.0, 10.0), seconds: float = 20.0, seed: int = 1,
-                  png: str | Path | None = "bench_latency.png", gate: bool = True) -> dict[str, Any]:
+                  png: str | Path | None = "bench_latency.png", gate: bool = True,
+                  fuse: bool = True) -> dict[str, Any]:
+    """``fuse=False`` turns the runtime's fusion off (``runtime: {fuse: false}``), to measure what it saves."""
     with quiet_logs():
-        return _bench_latency(scene, blocks_ms, seconds, seed, png, gate)
+        return _bench_latency(scene, blocks_ms, seconds, seed, png, gate, fuse)
 
 
-def _bench_latency(scene, blocks_ms, seconds, seed, png, gate) -> dict[str, Any]:
+def _bench_latency(scene, blocks_ms, seconds, seed, png, gate, fuse=True) -> dict[str, Any]:
     from ..config import load_config
 
     _register_paced()
@@ -232,7 +275,7 @@ def _bench_latency(scene, blocks_ms, seconds, seed, png, gate) -> dict[str, Any]
         port = free_port()
         key = f"lat{n}"
         FEEDS[key] = {"samples": rec.samples, "rate": rate, "times": [], "go": False, "at_sink": {}}
-        cfg = _with_source(load_config(scene_path(scene), [f"ws.port={port}"]), key, n, gate)
+        cfg = _with_source(load_config(scene_path(scene), [f"ws.port={port}"]), key, n, gate, fuse)
         emit_block = _emitting_blocks(cfg, rec.samples, rate, n)
         with tempfile.TemporaryDirectory() as tmp:
             text = asyncio.run(_live(cfg, key, port, seconds, tmp))
@@ -271,7 +314,7 @@ def _bench_latency(scene, blocks_ms, seconds, seed, png, gate) -> dict[str, Any]
                      "met" if r["p99_ms"] <= 2.0 else "MISSED"])
         FEEDS.pop(key, None)
     res["load_after"] = load_average()
-    print(table(f"bench latency: {scene}{'' if gate else ' (activity gating off)'}, block available at the source -> touch event at a websocket client "
+    print(table(f"bench latency: {scene}{'' if gate else ' (activity gating off)'}{'' if fuse else ' (fusion off)'}, block available at the source -> touch event at a websocket client "
                 f"(another process), {seconds:g} s touched (load average {res['load_before']} -> {res['load_after']})",
                 ["block ms", "events", "expected", "p50 ms", "p99 ms", "max ms", "to sink p50", "to sink p99",
                  "from peak p50", "from peak p99", "p99 <= 2 ms"], rows))
@@ -303,24 +346,25 @@ def _proc_hwm(pid: int) -> float:
 
 
 def serve_worker(argv: list[str]) -> int:
-    """``python -m bioai2d.bench.live CONFIG REC PORT BLOCK PRUNE GATE``: ``bioai2d run`` on CONFIG with
-    its replay reading REC, the websocket on PORT, runtime prune/gate as given."""
+    """``python -m bioai2d.bench.live CONFIG REC PORT BLOCK PRUNE GATE [FUSE]``: ``bioai2d run`` on CONFIG
+    with its replay reading REC, the websocket on PORT, runtime prune/gate/fuse as given (1 or 0)."""
     from ..cli import _serve
     from ..config import load_config
 
-    config, rec, port, block, prune, gate = argv
+    config, rec, port, block, prune, gate, *rest = argv
+    fuse = rest[0] if rest else "1"
     overrides = [f"source.path={rec}", f"source.block={block}", f"ws.port={port}"]
     cfg = load_config(config, overrides)
     cfg = dataclasses.replace(cfg, runtime=cfg.runtime.model_copy(
-        update={"prune": prune == "1", "gate": gate == "1", "watch": False}))
+        update={"prune": prune == "1", "gate": gate == "1", "fuse": fuse == "1", "watch": False}))
     return asyncio.run(_serve(cfg, overrides))
 
 
 def measure_cpu(config: Path, rec: Path, topics, seconds: float, warmup: float = 3.0, block: float = 0.01,
-                prune: bool = True, gate: bool = True) -> dict[str, float]:
+                prune: bool = True, gate: bool = True, fuse: bool = True) -> dict[str, float]:
     port = free_port()
     daemon = subprocess.Popen([sys.executable, "-m", "bioai2d.bench.live", str(config), str(rec), str(port),
-                               str(block), "1" if prune else "0", "1" if gate else "0"],
+                               str(block), "1" if prune else "0", "1" if gate else "0", "1" if fuse else "0"],
                               stderr=subprocess.DEVNULL)
     client = Client(port, topics, rec.parent)
     try:
@@ -350,24 +394,30 @@ def bench_cpu(seconds: float = 10.0, warmup: float = 3.0, seed: int = 0,
         for name, r in recs.items():
             paths[name] = Path(tmp) / f"{name}.mcap"
             write_recording(paths[name], r.samples, r.rate)
-        runs = [(s, load, topics[s], True, True) for s in ("touchpad", "robot_dog") for load in ("idle", "touched")]
-        runs += [("touchpad", "idle", topics["touchpad"], True, False),
-                 ("robot_dog", "touched", ["touch"], True, True), ("robot_dog", "touched", ["touch"], False, True)]
-        for scene, load, tops, prune, gate in runs:
-            r = measure_cpu(scene_path(scene), paths[load], tops, seconds, warmup, prune=prune, gate=gate)
-            res[(scene, load, ",".join(tops), prune, gate)] = r
+        runs = [(s, load, topics[s], True, True, True) for s in ("touchpad", "robot_dog") for load in ("idle", "touched")]
+        runs += [("touchpad", "idle", topics["touchpad"], True, False, True),
+                 ("touchpad", "idle", topics["touchpad"], True, True, False),
+                 ("robot_dog", "idle", topics["robot_dog"], True, True, False),
+                 ("robot_dog", "touched", ["touch"], True, True, True),
+                 ("robot_dog", "touched", ["touch"], False, True, True)]
+        for scene, load, tops, prune, gate, fuse in runs:
+            r = measure_cpu(scene_path(scene), paths[load], tops, seconds, warmup, prune=prune, gate=gate, fuse=fuse)
+            if fuse:
+                res[(scene, load, ",".join(tops), prune, gate)] = r
+            else:  # (not a 5-tuple key: bench all reads those as the default runs)
+                res[f"{scene} {load} {','.join(tops)} fusion off"] = r
             rows.append([scene, load, ",".join(tops), "on" if prune else "off", "on" if gate else "off",
-                         r["cpu_pct"], r["rss_mb"]])
+                         "on" if fuse else "off", r["cpu_pct"], r["rss_mb"]])
     res["load_after"] = load_average()
     print(table(f"bench cpu: `bioai2d run` live at 10 kHz (10 ms replay blocks), a websocket client subscribed; "
                 f"CPU % of one core over {seconds:g} s after {warmup:g} s warm-up, peak RSS "
                 f"(load average {res['load_before']} -> {res['load_after']})",
-                ["scene", "load", "client topics", "prune", "gate", "CPU %", "peak RSS MB"], rows))
+                ["scene", "load", "client topics", "prune", "gate", "fuse", "CPU %", "peak RSS MB"], rows))
     if png:
         from .common import bar_png
 
-        bar_png(png, "live CPU % of one core (red = 3 %)", [f"{r[0]} {r[1]} {r[2]} p{r[3]} g{r[4]}" for r in rows],
-                [r[5] for r in rows], " %", target=3.0)
+        bar_png(png, "live CPU % of one core (red = 3 %)",
+                [f"{r[0]} {r[1]} {r[2]} p{r[3]} g{r[4]} f{r[5]}" for r in rows], [r[6] for r in rows], " %", target=3.0)
         print(f"wrote {png}")
     return res
 

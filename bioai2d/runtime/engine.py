@@ -9,6 +9,39 @@ Supervision: a stage that raises has the offending message dropped, is
 reported on ``status`` and replaced by a fresh instance after a backoff that
 doubles on consecutive failures; the rest of the graph keeps running (its
 lossless edges simply back up meanwhile).
+
+Fusion (``runtime: {fuse: true}``, the default): a queue hop costs a task
+switch and a loop iteration per message, which at 100 blocks/s is a large
+part of an idle daemon's CPU and adds to every event's latency. So a
+transform whose every input comes from one producer over lossless edges is
+*fused* into that producer: when the producer emits, the transform's
+``process()`` runs at once in the producer's task (and its own outputs are
+emitted the same way), instead of its message being queued. It is the same
+work in the same order - a transform has one producer and handles one message
+at a time either way - and everything else stays per node: its stats (calls,
+busy time, an inbox wait of 0), its activity (pruned = never called), its
+supervision, its hot-swap. The node keeps its task and inbox, and a message
+is queued instead of run inline whenever the inline call could reorder or
+block something: while the node is handling a message in its own task, while
+its inbox holds anything (FIFO), and while it waits out a restart backoff (a
+stage that raises inline is reported at once, and its own task sleeps and
+restarts it while its producer keeps going and its lossless edge backs up,
+exactly as unfused). End of stream always goes through the inbox, behind
+every message, so ``flush()`` ordering is unchanged. Not fused: async
+transforms (their side emits concurrently), ``offload`` stages (they await a
+thread), drop-oldest edges (the producer must never wait for them), and the
+consumers of a producer that also feeds a sink (a sink gets its message
+before a transform delays it: see ``_wire``). A sink whose ``consume()``
+never waits (``Sink.nonblocking``: the websocket sink only queues frames per
+client) is fused too, whatever its producers - it is the same one call per
+message, in arrival order (inline only while nothing is queued for it) - so a
+touch reaches the websocket writer before a transform also taking it (the
+tracker) runs. A fused transform whose ``process()`` returns an awaitable
+(the classifier, when a block finishes a window: a worker thread) hands it to
+its own task, which awaits it and emits the result while the producer goes on;
+its next messages queue until then, as unfused. One difference remains: a source cancelled at shutdown while
+an inline chain below it waits on back-pressure leaves that message part-way,
+as it would a message it had not yet handed over.
 """
 
 from __future__ import annotations
@@ -27,9 +60,38 @@ from ..messages import Message, SampleBlock, Status
 from ..metrics import Histogram
 from ..stage import AsyncTransform, Sink, Source, Stage, StageContext, Transform
 from .demand import compute_demand
-from .queues import EOS, Edge, Inbox
+from .queues import EOS, LOSSLESS, Edge, Inbox
 
 log = logging.getLogger("bioai2d.runtime")
+
+
+class _Marker:
+    """An inbox item from the runtime to a fused node's own task (not a message)."""
+
+    __slots__ = ()
+
+
+class _Restart(_Marker):
+    """A fused node failed inline: its own task restarts it (after the backoff)."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "RESTART"
+
+
+_RESTART = _Restart()
+
+
+class _Awaiting(_Marker):
+    """A fused node's ``process()`` returned an awaitable (work in a worker thread,
+    like the classifier's windows): its own task awaits it and emits the result,
+    so that the producer does not wait for it."""
+
+    __slots__ = ("aw", "t0")
+
+    def __init__(self, aw: Any, t0: float):
+        self.aw, self.t0 = aw, t0
 
 
 @dataclass
@@ -61,6 +123,13 @@ class Node:
     # Per-call duration and inbox wait (bioai2d.metrics): for the stats event and Prometheus.
     latency: Histogram = field(default_factory=Histogram)
     wait: Histogram = field(default_factory=Histogram)
+    # Fusion (module docstring): whether its producer may run it inline, and
+    # the per-message state that decides whether it does.
+    fused: bool = False
+    busy: bool = False  # handling a message, inline or in its own task (the call and its emits)
+    recovering: bool = False  # failed inline: its own task restarts it; messages queue meanwhile
+    restart_in: float = 0.0
+    idle_waiter: asyncio.Future | None = None  # the node's own task waiting for an inline call to end
 
     @property
     def kind(self) -> str:
@@ -139,6 +208,39 @@ class Runtime:
         for node in self.nodes.values():
             for edges in node.out.values():
                 edges.sort(key=lambda e: self.nodes[e.dst].kind != "sink")
+        for node in self.nodes.values():
+            node.busy = node.recovering = False
+        self._plan_fusion()
+
+    def _plan_fusion(self) -> None:
+        """Which nodes run inline in their producers' tasks (module docstring); at a block boundary."""
+        fuse = bool(getattr(self.config.runtime, "fuse", True))
+        for node in self.nodes.values():
+            node.fused = fuse and self._fusable(node)
+        for e in self.edges:
+            dst = self.nodes[e.dst]
+            e.fused = dst if dst.fused else None
+
+    def _fusable(self, node: Node) -> bool:
+        """Whether ``node`` may run inline in its producers' tasks (module docstring)."""
+        cls = node.spec.cls
+        if not node.in_edges or any(e.policy != LOSSLESS for e in node.in_edges):
+            return False
+        if node.kind == "sink":
+            return bool(getattr(cls, "nonblocking", False))
+        if node.kind != "transform" or issubclass(cls, AsyncTransform) or getattr(cls, "offload", False):
+            return False
+        srcs = {e.src for e in node.in_edges}
+        if len(srcs) != 1:
+            return False
+        src = self.nodes[next(iter(srcs))]
+        if src.kind == "sink" or issubclass(src.spec.cls, AsyncTransform):
+            return False
+        # A producer that also feeds a sink keeps its consumers queued: the
+        # sink is woken first and runs before them (see the sort above); an
+        # inline transform would run before the sink could (the tracker,
+        # ~0.5 ms per touch, would delay every touch to the websocket).
+        return not any(self.nodes[e.dst].kind == "sink" for es in src.out.values() for e in es)
 
     # ----------------------------------------------------------------- status
 
@@ -219,7 +321,126 @@ class Runtime:
         node.stats.emitted += 1
         for e in node.out.get(port, ()):
             if e.active:
-                await e.put(msg)
+                dst = e.fused
+                if dst is not None and not dst.busy and not dst.recovering and not dst.inbox.items:
+                    if dst.spec.kind == "sink":
+                        await self._inline_sink(dst, e, msg)
+                    else:
+                        await self._inline(dst, e, msg)
+                else:
+                    await e.put(msg)
+
+    def _inline_failed(self, node: Node, edge: Edge, exc: Exception) -> None:
+        """A fused node raised inline: report it now; its own task waits out the
+        backoff and restarts it (``_RESTART``), so that the producer keeps going
+        and the node's messages queue behind the restart, as if it had failed there."""
+        self._failed(node, exc)
+        node.recovering = True
+        self._on_put()
+        node.inbox._push(edge, _RESTART)
+
+    def _inline_done(self, node: Node) -> None:
+        """A message handled: ``node`` is free, or handed straight to its own task if that waits."""
+        w, node.idle_waiter = node.idle_waiter, None
+        if w is not None and not w.done():
+            # busy stays set: the node's task holds the next message, and no
+            # producer may run one inline before it (FIFO)
+            w.set_result(None)
+            return
+        node.busy = False
+
+    async def _claim(self, node: Node) -> None:
+        """The node's own task takes its next message: mark it busy, after an inline call still running."""
+        if node.busy:  # an inline call, suspended in a producer's task, has not returned yet
+            node.idle_waiter = asyncio.get_running_loop().create_future()
+            await node.idle_waiter  # _inline_done hands busy over
+        node.busy = True
+
+    async def _inline_sink(self, node: Node, edge: Edge, msg: Message) -> None:
+        """``_sink_loop``'s body for a fused (non-blocking) sink, in the producer's task."""
+        edge.sent += 1
+        if node.demand is not None and edge.topic not in node.demand:
+            node.stats.skipped += 1
+            return
+        node.wait.observe(0.0)
+        node.busy = True
+        try:
+            t0 = time.perf_counter()
+            try:
+                r = node.stage.consume(edge.dst_port, edge.topic, msg)  # type: ignore[attr-defined]
+                if inspect.isawaitable(r):
+                    await r
+            except Exception as exc:
+                self._inline_failed(node, edge, exc)
+                return
+            dt = time.perf_counter() - t0
+            st = node.stats
+            st.calls += 1
+            st.busy_s += dt
+            node.latency.observe(dt)
+            node.failures = 0
+        finally:
+            self._inline_done(node)
+
+    async def _inline(self, node: Node, edge: Edge, msg: Message) -> None:
+        """Handle ``msg`` for the fused ``node`` in the caller's task: ``_transform_loop``'s body, inline.
+
+        The caller checked that nothing is queued for ``node`` and that it is
+        not handling another message, so this is the order its own task would
+        have handled it in.
+        """
+        edge.sent += 1
+        if not node.active:  # (an active edge into an idle node does not happen; as the loop does)
+            node.stats.skipped += 1
+            return
+        node.wait.observe(0.0)
+        node.busy = True
+        handed = False
+        try:
+            t0 = time.perf_counter()
+            try:
+                out = node.stage.process(edge.dst_port, msg)  # type: ignore[attr-defined]
+                if out.__class__ is not list and out.__class__ is not tuple and inspect.isawaitable(out):
+                    # The node's own task waits for it (busy stays set until it has emitted the result).
+                    self._on_put()
+                    node.inbox._push(edge, _Awaiting(out, t0))
+                    handed = True
+                    return
+                out = list(out) if out else []
+            except Exception as exc:
+                self._inline_failed(node, edge, exc)
+                return
+            dt = time.perf_counter() - t0
+            st = node.stats
+            st.calls += 1
+            st.busy_s += dt
+            node.latency.observe(dt)
+            node.failures = 0
+            for port, m in out:
+                await self._emit(node, port, m)
+        finally:
+            if not handed:
+                self._inline_done(node)
+
+    async def _finish_awaiting(self, node: Node, item: _Awaiting) -> None:
+        """In the node's own task: await what its inline ``process()`` returned, then emit it."""
+        try:
+            try:
+                out = await item.aw
+                out = list(out) if out else []
+            except Exception as exc:
+                await self._recover(node, exc)
+                return
+            dt = time.perf_counter() - item.t0
+            st = node.stats
+            st.calls += 1
+            st.busy_s += dt
+            node.latency.observe(dt)
+            node.failures = 0
+            for port, m in out:
+                await self._emit(node, port, m)
+        finally:
+            self._inline_done(node)
 
     async def _source_emit(self, name: str, port: str, msg: Message) -> None:
         if not self.gate.is_set():
@@ -245,13 +466,21 @@ class Runtime:
 
     async def _recover(self, node: Node, exc: BaseException) -> None:
         """Report a failure, wait out the backoff, replace the stage by a fresh one."""
+        self._failed(node, exc)
+        await self._restart(node)
+
+    def _failed(self, node: Node, exc: BaseException) -> None:
+        """Count and report a failure; ``_restart`` then waits out the backoff it set."""
         node.stats.errors += 1
         node.failures += 1
-        delay = self._backoff(node)
+        delay = node.restart_in = self._backoff(node)
         where = str(exc) if isinstance(exc, Bioai2dError) else f"{type(exc).__name__}: {exc}"
         log.debug("stage %s failed", node.name, exc_info=exc)
         self.report(node.name, "error", error=where, restart_in=delay, errors=node.stats.errors)
-        await asyncio.sleep(delay)
+
+    async def _restart(self, node: Node) -> None:
+        """Wait out the backoff, then replace the stage by a fresh instance."""
+        await asyncio.sleep(node.restart_in)
         old = node.stage
         try:
             if isinstance(old, Sink):
@@ -318,7 +547,8 @@ class Runtime:
                 if msg is EOS:
                     pending.discard(id(edge))
                 else:
-                    node.wait.observe(node.inbox.last_wait)
+                    if not isinstance(msg, _Marker):
+                        node.wait.observe(node.inbox.last_wait)
                     yield edge, msg
             finally:
                 self._settle()
@@ -328,13 +558,26 @@ class Runtime:
             self._start_side(node)
         try:
             async for edge, msg in self._messages(node):
+                if msg is _RESTART:  # it failed inline (fused): restart it here, as if it had failed here
+                    try:
+                        await self._restart(node)
+                    finally:
+                        node.recovering = False
+                    continue
+                if msg.__class__ is _Awaiting:  # its inline process() left work that waits
+                    await self._finish_awaiting(node, msg)
+                    continue
                 if not node.active:
                     node.stats.skipped += 1
                     continue
+                await self._claim(node)  # a fused node's producer queues for it meanwhile (FIFO)
                 stage = node.stage
                 assert isinstance(stage, Transform)
-                for port, m in await self._call(node, stage.process, edge.dst_port, msg):
-                    await self._emit(node, port, m)
+                try:
+                    for port, m in await self._call(node, stage.process, edge.dst_port, msg):
+                        await self._emit(node, port, m)
+                finally:
+                    self._inline_done(node)
             stage = node.stage
             assert isinstance(stage, Transform)
             for port, m in await self._call(node, stage.flush, count=False):
@@ -374,12 +617,22 @@ class Runtime:
 
     async def _sink_loop(self, node: Node) -> None:
         async for edge, msg in self._messages(node):
+            if msg is _RESTART:  # it failed inline (fused): restart it here
+                try:
+                    await self._restart(node)
+                finally:
+                    node.recovering = False
+                continue
             if node.demand is not None and edge.topic not in node.demand:
                 node.stats.skipped += 1
                 continue
+            await self._claim(node)  # a producer queues for it meanwhile (FIFO)
             stage = node.stage
             assert isinstance(stage, Sink)
-            await self._call(node, stage.consume, edge.dst_port, edge.topic, msg)
+            try:
+                await self._call(node, stage.consume, edge.dst_port, edge.topic, msg)
+            finally:
+                self._inline_done(node)
         node.finished = True
 
     async def _source_loop(self, node: Node) -> None:
@@ -526,6 +779,7 @@ class Runtime:
         new_edges = sorted(e.key() for e in new.edges)
         if not fresh and not removed and old_edges == new_edges:
             self.config = new  # runtime options may have changed; nothing to swap
+            self._plan_fusion()  # (drained: nothing is inline now)
             self.report("", "reload", changed=[], added=[], removed=[])
             return True
 

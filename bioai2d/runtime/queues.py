@@ -82,7 +82,7 @@ class Edge:
 
     __slots__ = (
         "src", "src_port", "dst", "dst_port", "topic", "policy", "capacity",
-        "inbox", "queued", "drops", "sent", "active", "_space", "_on_put", "_on_drop",
+        "inbox", "queued", "drops", "sent", "active", "fused", "_space", "_on_put", "_on_drop",
     )
 
     def __init__(
@@ -107,6 +107,8 @@ class Edge:
         self.drops = 0
         self.sent = 0
         self.active = True
+        # The consumer's runtime node when the runtime runs it inline (fusion, runtime/engine.py), else None.
+        self.fused: Any = None
         self._space: asyncio.Event | None = None
         self._on_put = on_put or (lambda: None)
         self._on_drop = on_drop or (lambda: None)
