@@ -424,9 +424,12 @@ def test_events_equal_a_plain_reference_implementation(block):
     assert [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in got] == \
         [(r[0], r[1], r[2], r[3], r[4]) for r in ref]
     for e, r in zip(got, ref):
-        np.testing.assert_allclose(e.fit, r[5], rtol=1e-9, atol=1e-15)
-        np.testing.assert_allclose(e.fit_noise, r[6], rtol=1e-9, atol=1e-15)
-        np.testing.assert_allclose([e.pulse_snr, e.misfit], [r[7], r[8]], rtol=1e-8)
+        # (measured: ~1e-14 for the amplitudes, their noise and the pulse SNR;
+        # ~3e-13 for the misfit, a small residual of pulses at SNR ~1000)
+        np.testing.assert_allclose(e.fit, r[5], rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(e.fit_noise, r[6], rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(e.pulse_snr, r[7], rtol=1e-12)
+        np.testing.assert_allclose(e.misfit, r[8], rtol=1e-10)
 
 
 def _bandpassed(rec):
@@ -454,3 +457,119 @@ def test_gating_changes_nothing_but_skips_the_quiet_correlations():
     assert len(ev_g) > 20
     assert [tuple(vars(e).values()) for e in ev_g] == [tuple(vars(e).values()) for e in ev_u]
     assert all(c._value is not None for c in (e[2] for e in ungated.state.history))
+
+
+# ------------------------------------- the optimised paths (issue 9)
+
+@functools.lru_cache(maxsize=1)
+def _touched():
+    """A simulated touched session, bandpassed as the touchpad scene does, its
+    events in one block, and the plain reference's events."""
+    rec = generate(duration=4.0, seed=5)
+    y = _bandpassed(rec)
+    cfg = DetectorConfig.from_ms(rec.rate, floor=2e-5)
+    one = _events(SpikeDetector(cfg, 4), y, [len(y)])
+    return y, cfg, one, _reference_events(y, cfg)
+
+
+def test_touched_session_matches_the_reference_in_one_block():
+    _, _, one, ref = _touched()
+    assert len(ref) > 30
+    assert [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in one] == [r[:5] for r in ref]
+    for e, r in zip(one, ref):
+        np.testing.assert_allclose(np.r_[e.fit, e.fit_noise, e.pulse_snr], np.r_[r[5], r[6], r[7]], rtol=1e-12)
+        np.testing.assert_allclose(e.misfit, r[8], rtol=1e-10)
+
+
+@settings(max_examples=40, deadline=None)
+@given(sizes=st.lists(st.integers(min_value=1, max_value=3000), min_size=1, max_size=60),
+       gaps=st.lists(st.tuples(st.integers(0, 40000), st.integers(1, 600)), max_size=2))
+def test_touched_events_bit_identical_for_any_split_fit_included(sizes, gaps):
+    """Every field of every event - the fit, its noise, the pulse SNR and the
+    misfit too - is the same float for any block split, with or without
+    serial gaps (the reference above fixes their values)."""
+    y, cfg, one, _ = _touched()
+    # serial gaps: cut out [at, at + length) and jump the index over it
+    keep = np.ones(len(y), bool)
+    for at, length in gaps:
+        keep[at : at + length] = False
+    idx = np.flatnonzero(keep)
+    pieces = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+    ref_det, det = SpikeDetector(cfg, 4), SpikeDetector(cfg, 4)
+    want, got = [], []
+    c = itertools.cycle(sizes)
+    for piece in pieces:
+        start = int(piece[0])
+        chunk = y[piece]
+        want += ref_det.step(start, chunk)
+        j = 0
+        while j < len(chunk):
+            k = next(c)
+            got += det.step(start + j, chunk[j : j + k])
+            j += k
+    want += ref_det.flush()
+    got += det.flush()
+    if not gaps:
+        assert want == one
+    assert len(got) > 30 and all(len(e.fit) == 4 for e in got)
+    assert got == want
+
+
+def test_touched_one_sample_blocks_bit_identical():
+    y, cfg, _, _ = _touched()
+    n = 12000  # (1.2 s: three noise windows of warm-up and history, then pulses)
+    ref = _events(SpikeDetector(cfg, 4), y[:n], [n])
+    assert len(ref) > 5
+    assert _events(SpikeDetector(cfg, 4), y[:n], [1] * n) == ref
+
+
+def test_fit_false_finds_the_same_pulses_and_gate_false_the_same_events():
+    y, cfg, one, _ = _touched()
+    sizes = [733] * (len(y) // 733 + 1)
+    nofit = _events(SpikeDetector(cfg, 4, fit=False), y, sizes)
+    assert [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in nofit] == \
+        [(e.index, e.amplitudes, e.snr, e.noise, e.channel_noise) for e in one]
+    assert all(e.fit == () and e.fit_noise == () and e.pulse_snr == 0.0 and e.misfit == 0.0 for e in nofit)
+    assert _events(SpikeDetector(cfg, 4, gate=False), y, sizes) == one
+
+
+@settings(max_examples=200, deadline=None)
+@given(n=st.integers(1, 400), L=st.integers(1, 60),
+       cuts=st.lists(st.tuples(st.integers(0, 399), st.integers(1, 120)), max_size=8))
+def test_pair_counts_are_the_masks_lag_products(n, L, cuts):
+    """The masked correlation's pair counts from the quiet runs equal
+    sum_t m_t m_t+l of the 0/1 mask, holes shorter than the lags included."""
+    from bioai2d.dsp.spikes import _pair_counts
+
+    m = np.ones(n)
+    for a, length in cuts:
+        m[a : a + length] = 0.0
+    # the mask's zeros as sorted, disjoint [r0, r1) intervals
+    z = np.flatnonzero(m == 0)
+    runs = np.split(z, np.flatnonzero(np.diff(z) > 1) + 1) if z.size else []
+    masked = [[int(r[0]), int(r[-1]) + 1] for r in runs]
+    want = np.array([np.dot(m[: n - l], m[l:]) if l < n else 0.0 for l in range(L)])
+    assert np.array_equal(_pair_counts(masked, n, L), want)
+
+
+def test_window_correlations_are_the_masked_estimator():
+    """rho and corr of a window equal the docstring's masked estimator, computed plainly."""
+    from bioai2d.dsp.spikes import _correlations
+
+    rng = np.random.default_rng(11)
+    n, C, L = 700, 4, 46
+    x = rng.normal(0, 1, (n, C)) @ np.array([[1, .2, 0, 0], [0, 1, .3, 0], [0, 0, 1, .1], [.2, 0, 0, 1]])
+    x = np.cumsum(x, axis=0) * 0.1 + x  # some correlation in time
+    for masked in (None, [[0, 60], [200, 251], [300, 320], [650, 700]]):
+        m = np.ones(n)
+        for r0, r1 in masked or []:
+            m[r0:r1] = 0.0
+        xm = x * m[:, None]
+        cnt = np.array([np.dot(m[: n - l], m[l:]) for l in range(L)])
+        acov = np.array([np.sum(xm[: n - l] * xm[l:], axis=0) for l in range(L)]) / cnt[:, None]
+        rho = (acov / acov[0]).mean(axis=1)
+        cov = xm.T @ xm / cnt[0]
+        d = np.sqrt(np.diag(cov))
+        got_rho, got_corr = _correlations(x, masked, L)
+        np.testing.assert_allclose(got_rho, rho, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(got_corr, cov / np.outer(d, d), rtol=1e-12, atol=1e-15)

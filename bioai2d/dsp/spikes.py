@@ -65,9 +65,33 @@ time. So:
 The hot path is vectorised per block; Python loops run only over noise windows
 touched by the block and over detected pulses. Activity gating (``gate``, on
 by default): a window's noise correlations, which only the matched filter
-uses, are estimated when a pulse first needs them, not at every window's end,
-so a quiet stream costs one MAD per window (the estimate is the same function
-of the same samples either way, so the events are identical).
+uses, are estimated when a pulse first needs them, or at the end of a window
+that had pulses in it (one of the next pulses will need it, and its samples
+are still in the cache then), not at every window's end, so a quiet stream
+costs one MAD per window (the estimate is the same function of the same
+samples either way, so the events are identical). With ``fit=False`` they
+are never estimated.
+
+How it is made cheap (issue 9: a touched pad's pulses and windows, not its
+samples, are what the detector pays for), each step the same function of the
+same samples as the plain description above:
+
+* The pulse mask is kept as the list of masked *intervals* ``[u, last + R]``
+  of the above-threshold runs (it changes only where a pulse is), not as a
+  per-sample column; a window's quiet rows are their complement.
+* A window's correlation needs the masked lags' pair counts: they follow
+  exactly from the quiet runs (overlaps of interval pairs). Only ``L`` lags
+  are needed, so they are direct lag sums (``np.correlate``), cheaper than
+  FFTs of ``n + L - 1`` points; and the channels' autocorrelations are only
+  ever used normalised and averaged, so they are weighted and summed at once.
+* A noise model's fit matrices (M, b = tr(M T), the channel covariance) are
+  made once per noise model, i.e. once per noise window, and each pulse pays
+  only for its own few products (M times its window, with the sum carried
+  along as a last column; ``q' T q`` from ``T M = I - ridge M``, no product
+  with T). The results equal the plain formulas to float round-off (~1e-14
+  relative for the amplitudes, their noise and the pulse SNR; ~1e-13 for the
+  misfit, a small residual of large numbers), and are the same floats for any
+  block split.
 
 Non-finite samples (and |v| > :data:`SANE_LIMIT`) are treated as 0 and counted,
 so nothing non-finite ever reaches an event.
@@ -75,7 +99,6 @@ so nothing non-finite ever reaches an event.
 
 from __future__ import annotations
 
-import bisect
 import copy
 import math
 from collections import deque
@@ -206,61 +229,100 @@ class _WindowCorr:
     when it was made eagerly at the window's end, so the events do not change.
     """
 
-    __slots__ = ("_x", "_quiet", "_length", "_value")
+    __slots__ = ("_x", "_masked", "_length", "_value")
 
-    def __init__(self, x: np.ndarray, quiet: np.ndarray | None, length: int):
-        self._x, self._quiet, self._length = x, quiet, length
+    def __init__(self, x: np.ndarray, masked: list | None, length: int):
+        # x: the window's (n, channels) samples (never mutated); masked: the
+        # pulse rows [r0, r1) left out, or None to use every row
+        self._x, self._masked, self._length = x, masked, length
         self._value: tuple[np.ndarray | None, np.ndarray | None] | None = None
 
     def get(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         if self._value is None:
-            self._value = _correlations(self._x, self._quiet, self._length)
-            self._x = self._quiet = None  # the samples are no longer needed
+            self._value = _correlations(self._x, self._masked, self._length)
+            self._x = self._masked = None  # the samples are no longer needed
         return self._value
 
     def __deepcopy__(self, memo: dict) -> "_WindowCorr":
         other = _WindowCorr.__new__(_WindowCorr)
-        other._x, other._quiet, other._length = self._x, self._quiet, self._length  # never mutated
+        other._x, other._masked, other._length = self._x, self._masked, self._length  # never mutated
         other._value = self._value
         return other
 
 
-def _correlations(x: np.ndarray, quiet: np.ndarray | None, L: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+def _pair_counts(masked: list, n: int, L: int) -> np.ndarray:
+    """sum_t m_t m_t+l for lags 0..L-1 of the 0/1 quiet mask of ``n`` rows whose
+    zeros are the sorted, disjoint row intervals ``masked``, exactly: the
+    overlaps |U_i n (U_j - l)| of the quiet runs U, summed over run pairs."""
+    starts, ends, prev = [], [], 0
+    for r0, r1 in masked:
+        if r0 > prev:
+            starts.append(prev)
+            ends.append(r0)
+        prev = r1
+    if prev < n:
+        starts.append(prev)
+        ends.append(n)
+    if not starts:
+        return np.zeros(L)
+    lags = _LAGS.get(L)
+    if lags is None:
+        lags = _LAGS[L] = np.arange(L, dtype=np.float64)
+    if all(a - b >= L - 1 for a, b in zip(starts[1:], ends[:-1])):
+        # the usual case (a pulse's hole is refractory + 1 > L - 1 samples
+        # long): no lag < L spans a hole, so each run only pairs with itself
+        lens = np.array([b - a for a, b in zip(starts, ends)], dtype=np.float64)
+        ov = lens[:, None] - lags
+        np.maximum(ov, 0.0, out=ov)
+        return ov.sum(axis=0)
+    a = np.array(starts, dtype=np.float64)
+    b = np.array(ends, dtype=np.float64)
+    ov = np.minimum(b[:, None, None], (b[:, None] - lags)[None]) - np.maximum(a[:, None, None], (a[:, None] - lags)[None])
+    np.maximum(ov, 0.0, out=ov)
+    return ov.sum(axis=(0, 1))
+
+
+_LAGS: dict[int, np.ndarray] = {}
+
+
+def _correlations(x: np.ndarray, masked: list | None, L: int) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The window's noise autocorrelation (lags 0..L-1, normalised, averaged
     over the channels) and channel correlation, on its quiet samples only: the
     masked estimator sum(m_t m_t+l x_t x_t+l) / sum(m_t m_t+l) keeps lags exact
-    across the holes the pulses leave."""
-    n = x.shape[0]
+    across the holes the pulses leave. ``x`` is (n, channels)."""
+    n, C = x.shape
     if n < 2 * L:
         return None, None
-    # lags < L of a linear correlation need an FFT of n + L - 1 points, not 2n;
-    # the channels go along the last axis (contiguous), which pocketfft does fastest
-    nfft = 1 << int(math.ceil(math.log2(n + L - 1)))
-    C = x.shape[1]
-    if quiet is None:
-        xm = x
-        rows = np.ascontiguousarray(x.T)
+    # the channels in rows, each followed by L - 1 zeros: lag l's products are
+    # then one dot of the row with itself shifted (np.correlate's "valid" lags)
+    xm = np.empty((C, n + L - 1))
+    xm[:, n:] = 0.0
+    xm[:, :n] = x.T
+    if masked:
+        for r0, r1 in masked:
+            xm[:, r0:r1] = 0.0
+        cmm = np.maximum(_pair_counts(masked, n, L), 1.0)
     else:
-        m = quiet.astype(np.float64)
-        xm = x * m[:, None]
-        rows = np.vstack((xm.T, m))  # the mask's own correlation rides along: one FFT call
-    f = np.fft.rfft(rows, nfft)
-    c = np.fft.irfft(f.real * f.real + f.imag * f.imag, nfft)[:, :L]
-    cxx = c[:C].T
-    if quiet is None:
-        cmm = (n - np.arange(L)).astype(np.float64)  # pair counts of a full window
-    else:
-        cmm = np.maximum(np.rint(c[C]), 1.0)  # pair counts (FFT round-off removed)
-    acov = cxx / cmm[:, None]
-    var = acov[0]
-    ok = var > 0
-    if not ok.any():
+        cmm = n - np.arange(L, dtype=np.float64)  # pair counts of a full window
+    G = (xm @ xm.T).tolist()  # (C, C): lag-0 products, for the normalisation and the channel covariance
+    e = [G[k][k] for k in range(C)]
+    nok = sum(v > 0 for v in e)
+    if not nok:
         return None, None
-    rho = (acov[:, ok] / var[ok]).mean(axis=1)
-    cov = (xm.T @ xm) / cmm[0]
-    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-    corr = np.clip(cov / np.outer(d, d), -1.0, 1.0)
-    return rho, corr
+    # rho = mean over the channels of acov_k / var_k = (cmm_0 / cmm) * sum_k cxx_k / (K e_k).
+    # Only L lags are needed: direct dot products (4 x L dots of n) cost less than
+    # FFTs of n + L - 1 points (and direct sums carry less round-off than a transform)
+    wts = np.array([1.0 / (v * nok) if v > 0 else 0.0 for v in e])
+    c = wts @ np.array([np.correlate(row, row[:n], "valid") for row in xm])
+    c0 = float(cmm[0])
+    # rho and corr are views of one vector, so that the medians over the
+    # window history are one sort (_history_correlations)
+    vec = np.empty(L + C * C)
+    np.multiply(c, c0 / cmm, out=vec[:L])
+    # the channel correlation from the covariance cov = G / c0 (16 numbers: plain Python)
+    d = [math.sqrt(max(v / c0, 1e-300)) for v in e]
+    vec[L:] = [min(1.0, max(-1.0, (g / c0) / (di * dj))) for row, di in zip(G, d) for g, dj in zip(row, d)]
+    return vec[:L], vec[L:].reshape(C, C)
 
 
 class NoiseModel:
@@ -279,6 +341,7 @@ class NoiseModel:
         self._rho, self._corr, self._lazy = rho, corr, lazy
         self._mats: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self._cov: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._fitc: tuple | None = None
 
     def _resolve(self) -> None:
         if self._lazy is not None:
@@ -308,27 +371,35 @@ class NoiseModel:
             else:
                 rho = self.rho[:length]
             T = rho[_toeplitz_index(length)]  # (scipy.linalg.toeplitz(rho), without its checks)
-            eye = np.eye(length)
+            diag = slice(None, None, length + 1)  # T.flat[diag]: the diagonal
             # a median of estimated autocorrelations need not be positive
             # semi-definite (Cholesky is the cheap test); if not, clip its
             # negative eigenvalues, so that variances stay >= 0
-            try:
-                np.linalg.cholesky(T + 1e-9 * eye)
-            except np.linalg.LinAlgError:
+            # (the matrices are symmetric: their transposes are the Fortran-ordered
+            # arrays LAPACK wants, handed over without a copy)
+            A = T.copy()
+            A.flat[diag] += 1e-9  # T + 1e-9 I, without the identity
+            _, info = lapack.dpotrf(A.T, lower=True, clean=False, overwrite_a=True)
+            if info != 0:
                 lam, V = np.linalg.eigh(T)
                 T = (V * np.maximum(lam, 1e-9)) @ V.T
+                T = (T + T.T) / 2.0  # (exactly symmetric, as the transposes above assume)
             # the inverse from a Cholesky factor: T + ridge is positive definite,
             # and LAPACK's potrf/potri take a fifth of a general (LU) inverse's time
-            A = T + FIT_RIDGE * eye
-            c, info = lapack.dpotrf(A, lower=False, clean=True)
+            A = T.copy()
+            A.flat[diag] += FIT_RIDGE
+            c, info = lapack.dpotrf(A.T, lower=False, clean=True, overwrite_a=True)
             if info == 0:
-                M, info = lapack.dpotri(c, lower=False)
+                M, info = lapack.dpotri(c, lower=False, overwrite_c=True)
             if info == 0:
-                M = np.triu(M) + np.triu(M, 1).T  # (potri fills the upper triangle)
+                # potri fills the upper triangle (the lower one is clean=True's
+                # zeros): add the transpose, and halve the doubled diagonal (exact)
+                M += M.T
+                M.flat[diag] *= 0.5
             else:  # (cannot happen for a PSD T; kept as a guard)
-                M = np.linalg.inv(A)
-            # tr(M T) = sum_ij M_ij T_ji, without the product
-            got = (M, T, float(np.einsum("ij,ji->", M, T)))
+                M = np.linalg.inv(T + FIT_RIDGE * np.eye(length))
+            # tr(M T) = sum_ij M_ij T_ij for the symmetric pair, without the product
+            got = (M, T, float(np.vdot(M, T)))
             self._mats[length] = got
         return got
 
@@ -344,6 +415,19 @@ class NoiseModel:
             self._cov = (C, C.sum(axis=1), float(C.sum()))
         return self._cov
 
+    def _fit_consts(self, length: int) -> tuple:
+        """What every pulse's fit under this noise shares, as plain floats where
+        they are few: (length, M, b, b C row sums, b C total, channel sigmas,
+        their squares times b * channels)."""
+        got = self._fitc
+        if got is None or got[0] != length:
+            M, _, b = self.matrices(length)
+            _, rows, total = self._channel_cov()
+            sg = [max(v, _TINY_SIGMA) for v in self.sigma_ch]
+            got = self._fitc = (length, M, b, [b * v for v in rows.tolist()], b * total, sg,
+                                [v * v * b * len(sg) for v in sg])
+        return got
+
 
 @dataclass
 class _OpenPulse:
@@ -355,7 +439,7 @@ class _OpenPulse:
     sigma_sum: float  # noise in effect at the peak
     sigma_ch: tuple[float, ...]
     noise: NoiseModel | None = None  # ... all of it (for the fit)
-    win: np.ndarray | None = None  # (fit_length, channels): the samples around the peak
+    win: np.ndarray | None = None  # (2 fit_length, channels + 1): the samples around the peak and their sum, then scratch
     win_start: int = 0  # absolute index of win[0]
     filled: int = 0  # absolute index one past the last sample copied into win
 
@@ -367,12 +451,18 @@ class DetectorState:
     channels: int
     next_index: int | None = None  # index one past the last sample seen
     win_id: int | None = None  # window whose samples are being collected
-    win_buf: np.ndarray | None = None  # (window, channels + 2): channels..., sum, pulse mask
+    win_x: np.ndarray | None = None  # (window, channels): the window's samples ...
+    win_s: np.ndarray | None = None  # (window,): ... and their sums
     win_fill: int = 0
-    last_above: int | None = None  # latest above-threshold sample index (for the noise mask)
-    history: deque = field(default_factory=deque)  # of (sigma_sum, sigma_ch, rho, corr) tuples
+    win_segs: list = field(default_factory=list)  # [row, absolute index, count] of each contiguous stretch
+    # pulse mask: sorted, disjoint absolute intervals [start, end) of the samples
+    # at or within `refractory` after an above-threshold one (only those that can
+    # still touch the current window or later ones are kept)
+    masked: list = field(default_factory=list)
+    history: deque = field(default_factory=deque)  # of (sigma_sum, sigma_ch, _WindowCorr) tuples
     open: _OpenPulse | None = None
-    ring: np.ndarray | None = None  # the last fit_pre samples before next_index (0 where unknown)
+    ring: np.ndarray | None = None  # (fit_pre, channels): the samples before next_index (0 where unknown) ...
+    ring_s: np.ndarray | None = None  # (fit_pre,): ... and their sums
     non_finite: int = 0  # input values treated as 0
     rejected: int = 0  # pulses that failed the coincidence test
     emitted: int = 0
@@ -381,19 +471,22 @@ class DetectorState:
         return copy.deepcopy(self)
 
 
-def _snr(amps: np.ndarray, sigma: np.ndarray) -> float:
+def _snr(amps: list[float], sigma: list[float]) -> float:
     """The issue's pulse SNR: |sum of the amplitudes| / per-channel noise (RMS over channels)."""
-    # np.add.reduce is what np.mean and np.sum do, without their Python wrappers
-    # (this runs twice per pulse): the same floats
-    rms = max(math.sqrt(float(np.add.reduce(sigma * sigma)) / sigma.size), _TINY_SIGMA)
-    return min(abs(float(np.add.reduce(amps))) / rms, 1e300)
+    rms = max(math.sqrt(math.fsum([v * v for v in sigma]) / len(sigma)), _TINY_SIGMA)
+    return min(abs(math.fsum(amps)) / rms, 1e300)
 
 
-def _mad_sigma(a: np.ndarray) -> np.ndarray:
-    """Column-wise MAD-based sigma of ``(n, m)`` (upper median for even n: plenty robust)."""
-    k = a.shape[0] // 2
-    med = np.partition(a, k, axis=0)[k]
-    return MAD_TO_SIGMA * np.partition(np.abs(a - med), k, axis=0)[k]
+def _mad_sigma(rows: np.ndarray) -> list[float]:
+    """Row-wise MAD-based sigma of ``(m, n)`` (upper median for even n: plenty
+    robust). ``rows`` is scratch: it is partitioned in place (rows are what
+    numpy partitions fastest)."""
+    k = rows.shape[1] // 2
+    rows.partition(k, axis=1)
+    dev = rows - rows[:, k : k + 1]
+    np.abs(dev, out=dev)
+    dev.partition(k, axis=1)
+    return (MAD_TO_SIGMA * dev[:, k]).tolist()
 
 
 def _median(v: list[float]) -> float:
@@ -407,11 +500,11 @@ def _median(v: list[float]) -> float:
 
 def _history_correlations(entries: list, L: int, channels: int) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Medians over the windows of their noise correlations (see :class:`_WindowCorr`)."""
-    rhos, corrs = [], []
+    rhos, corrs, vecs = [], [], []
     for e in entries:
         if len(e) == 3 and isinstance(e[2], _WindowCorr):
             rho, corr = e[2].get()
-        elif len(e) > 3:  # an eagerly estimated entry (a predecessor's state)
+        elif len(e) > 3:  # an eagerly estimated entry
             rho, corr = e[2], e[3]
         else:
             continue
@@ -420,12 +513,20 @@ def _history_correlations(entries: list, L: int, channels: int) -> tuple[np.ndar
             rhos.append(rho)
         if corr is not None and corr.shape == (channels, channels):
             corrs.append(corr)
+        vecs.append(rho.base if rho is not None and corr is not None and rho.base is not None
+                    and rho.base is corr.base and rho.base.size == L + channels * channels else None)
+    if vecs and len(vecs) == len(rhos) == len(corrs) and all(v is not None for v in vecs):
+        # (the usual case: every window's rho and corr in one vector: one median)
+        m = _median_rows(vecs)
+        return m[:L], m[L:].reshape(channels, channels)
     return (_median_rows(rhos) if rhos else None, _median_rows(corrs) if corrs else None)
 
 
 def _median_rows(arrays: list[np.ndarray]) -> np.ndarray:
     """``np.median(np.array(arrays), axis=0)``, the same floats, without its overhead
     (a sort of a handful of rows; NaN, which no estimate holds, would sort last)."""
+    if len(arrays) == 1:
+        return arrays[0]
     a = np.sort(np.array(arrays), axis=0)
     n = a.shape[0]
     if n % 2:
@@ -445,6 +546,23 @@ def _toeplitz_index(length: int) -> np.ndarray:
 _TOEPLITZ_INDEX: dict[int, np.ndarray] = {}
 
 
+def _fallback(op: _OpenPulse) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
+    """A pulse's amplitudes when no fit can be made: the peak's, with the channels' noise."""
+    sg = [max(v, _TINY_SIGMA) for v in op.sigma_ch]
+    return op.peak_values, tuple(sg), _snr(op.peak_values, sg), 0.0
+
+
+def _eye_below(channels: int) -> np.ndarray:
+    """A fresh (channels + 1, channels) array: the identity over a last row (to be filled)."""
+    got = _EYE_BELOW.get(channels)
+    if got is None:
+        got = _EYE_BELOW[channels] = np.vstack((np.eye(channels), np.zeros((1, channels))))
+    return got.copy()
+
+
+_EYE_BELOW: dict[int, np.ndarray] = {}
+
+
 class SpikeDetector:
     """Stateful detector: ``step(index, block)`` then, at end of stream, ``flush()``."""
 
@@ -455,8 +573,9 @@ class SpikeDetector:
         self.config = config
         #: Activity gating: a window's noise correlations (the matched filter's
         #: only input beyond the sigmas) are estimated only if a pulse needs
-        #: them. False estimates them at every window's end, as a reference for
-        #: what gating saves; the events are the same either way.
+        #: them (or the window itself had pulses). False estimates them at every
+        #: window's end, as a reference for what gating saves; the events are
+        #: the same either way.
         self.gate = gate
         #: The matched-filter fit (``fit``, ``fit_noise``, ``pulse_snr``, ``misfit``).
         #: False leaves those empty / 0 and never estimates the noise correlations
@@ -471,9 +590,9 @@ class SpikeDetector:
         st = self.state
         if st.history.maxlen != self.config.history:
             st.history = deque(st.history, maxlen=self.config.history)
-        if st.win_buf is not None and st.win_buf.shape[0] != self.config.window:
+        if st.win_x is not None and st.win_x.shape != (self.config.window, st.channels):
             # the windows no longer line up: start estimating afresh
-            st.win_id, st.win_buf, st.win_fill = None, None, 0
+            st.win_id, st.win_x, st.win_s, st.win_fill, st.win_segs = None, None, None, 0, []
             st.history.clear()
 
     def adopt(self, state: DetectorState) -> None:
@@ -511,29 +630,73 @@ class SpikeDetector:
 
     def _finish_window(self) -> None:
         st = self.state
-        if st.win_buf is not None and st.win_fill >= MIN_WINDOW_FILL * self.config.window:
-            full = st.win_buf[: st.win_fill]
-            quiet = full[:, -1] == 0.0
-            use_quiet = quiet.sum() >= MIN_WINDOW_FILL * st.win_fill
-            buf = full[quiet] if use_quiet else full
-            stride = max(1, buf.shape[0] // MAD_SAMPLES)
-            s = _mad_sigma(buf[::stride, :-1])
-            # the correlations wait until a pulse needs them (_WindowCorr)
-            corr = _WindowCorr(full[:, : st.channels].copy(), quiet if use_quiet else None, self.config.fit_length)
-            if not self.gate:
+        if st.win_id is None:
+            return
+        W = self.config.window
+        n = st.win_fill
+        w_end = (st.win_id + 1) * W
+        if st.win_x is not None and n >= MIN_WINDOW_FILL * W:
+            # the window's pulse rows [r0, r1), from the masked intervals and
+            # the rows' absolute indices (a gap leaves no rows)
+            masked: list[list[int]] | None = []
+            n_masked = 0
+            ivs = st.masked
+            for r, i0, cnt in st.win_segs:
+                i1 = i0 + cnt
+                for u0, u1 in ivs:
+                    if u1 <= i0:
+                        continue
+                    if u0 >= i1:
+                        break
+                    r0, r1 = r + max(u0, i0) - i0, r + min(u1, i1) - i0
+                    n_masked += r1 - r0
+                    if masked and masked[-1][1] == r0:  # (contiguous across a gap)
+                        masked[-1][1] = r1
+                    else:
+                        masked.append([r0, r1])
+            C = st.channels
+            x, sm = st.win_x[:n], st.win_s[:n]
+            if masked and n - n_masked >= MIN_WINDOW_FILL * n:
+                keep = np.ones(n, dtype=bool)
+                for r0, r1 in masked:
+                    keep[r0:r1] = False
+                idx = keep.nonzero()[0]
+                idx = idx[:: max(1, idx.size // MAD_SAMPLES)]
+                sub = np.empty((C + 1, idx.size))
+                sub[:C] = x.take(idx, axis=0).T
+                sub[C] = sm.take(idx)
+            else:
+                masked = None  # none, or too many: the whole window
+                stride = max(1, n // MAD_SAMPLES)
+                sub = np.empty((C + 1, (n + stride - 1) // stride))
+                sub[:C] = x[::stride].T
+                sub[C] = sm[::stride]
+            s = _mad_sigma(sub)
+            # the correlations wait until a pulse needs them (_WindowCorr); the
+            # window's buffer goes with them, and the next window gets a new one.
+            # A window that had pulses in it is touched: one of the next pulses
+            # will need its estimate, and it is cheapest now, while its samples
+            # are still in the cache (a quiet window never pays for it).
+            corr = _WindowCorr(x, masked, self.config.fit_length)
+            st.win_x = None
+            if not self.gate or (n_masked and self.fit):
                 corr.get()
-            st.history.append((float(s[-1]), s[:-1].copy(), corr))
+            st.history.append((s[-1], tuple(s[:-1]), corr))
             self._noise_cache = None
-        st.win_id, st.win_fill = None, 0
+        # intervals that end in this window can no longer touch a later one
+        if st.masked and st.masked[0][1] <= w_end:
+            st.masked = [iv for iv in st.masked if iv[1] > w_end]
+        st.win_id, st.win_fill, st.win_segs = None, 0, []
 
     # -------------------------------------------------------------- main
     def step(self, index: int, block: np.ndarray) -> list[SpikeEvent]:
         """Process ``block`` (``(n, channels)``, first sample at ``index``); return finished spikes."""
         cfg, st = self.config, self.state
         x = np.asarray(block, dtype=np.float64)
-        if x.ndim != 2 or x.shape[1] != st.channels:
+        C = st.channels
+        if x.ndim != 2 or x.shape[1] != C:
             raise InputError(
-                f"spike detector: block must be (samples, {st.channels}), got shape {x.shape}"
+                f"spike detector: block must be (samples, {C}), got shape {x.shape}"
             )
         index = int(index)
         if st.next_index is not None and index < st.next_index:
@@ -551,21 +714,22 @@ class SpikeDetector:
             x = np.where(good, x, 0.0)
         # explicit left-to-right sum: the same float result for a row whatever
         # the block's shape or memory layout
-        s = x[:, 0].copy()
-        for k in range(1, st.channels):
-            s += x[:, k]
+        if C == 1:
+            s = x[:, 0].copy()
+        else:
+            s = x[:, 0] + x[:, 1]
+            for k in range(2, C):
+                s += x[:, k]
         self._shift_ring(index)
         if st.open is not None:
-            self._fill(st.open, index, x)
+            self._fill(st.open, index, x, s)
 
         # Thresholds and noise per sample, window segment by segment. The
         # estimate used for window w only involves windows < w, all of which
         # are finished before any sample of w is looked at.
         a = np.abs(s)
-        above_mask = np.empty(n, dtype=bool)
-        any_above = False
-        seg_noise: list[tuple[int, int, float, tuple[float, ...] | None]] = []
-        W = cfg.window
+        runs: list = []  # (first, last, noise): above-threshold runs (block rows)
+        W, R = cfg.window, cfg.refractory
         pos = 0
         while pos < n:
             i = index + pos
@@ -574,139 +738,152 @@ class SpikeDetector:
             if st.win_id is not None and st.win_id != w:
                 self._finish_window()  # a gap skipped the end of that window
             noise = self._noise_model()
-            m = end - pos
-            if noise is None:
-                above_mask[pos:end] = False  # warm-up: noise unknown, detect nothing
-                seg_noise.append((pos, end, 0.0, None, None))
-            else:
+            if noise is not None:  # (warm-up: noise unknown, detect nothing)
                 thr = max(cfg.threshold * noise.sigma_sum, cfg.floor)
-                np.greater(a[pos:end], thr, out=above_mask[pos:end])
-                seg_noise.append((pos, end, noise.sigma_sum, noise.sigma_ch, noise))
+                ab = ((a[pos:end] if pos or end < n else a) > thr).nonzero()[0]
+                if ab.size:
+                    self._runs(index, pos, ab, noise, runs)
             if st.win_id is None:
                 st.win_id = w
-                if st.win_buf is None:
-                    st.win_buf = np.empty((W, st.channels + 2))
+                if st.win_x is None:
+                    st.win_x = np.empty((W, C))
+                    st.win_s = np.empty(W)
                 st.win_fill = 0
-            buf = st.win_buf[st.win_fill : st.win_fill + m]
-            buf[:, : st.channels] = x[pos:end]
-            buf[:, st.channels] = s[pos:end]
-            # backward-looking pulse mask: at or within `refractory` after an above sample
-            ab = above_mask[pos:end]
-            if noise is not None and ab.any():
-                any_above = True
-                seg_idx = np.arange(index + pos, index + end)
-                last = np.where(ab, seg_idx, -1)
-                np.maximum.accumulate(last, out=last)
-                if st.last_above is not None:
-                    np.maximum(last, st.last_above, out=last)
-                st.last_above = int(last[-1])
-                buf[:, st.channels + 1] = (last >= 0) & (seg_idx - last <= cfg.refractory)
+            f, m = st.win_fill, end - pos
+            if m == n:
+                st.win_x[f : f + m] = x
+                st.win_s[f : f + m] = s
             else:
-                # only the tail of an earlier pulse, if any: a prefix of the segment
-                buf[:, st.channels + 1] = 0.0
-                if st.last_above is not None:
-                    k = st.last_above + cfg.refractory - (index + pos) + 1
-                    if k > 0:
-                        buf[: min(k, m), st.channels + 1] = 1.0
-            st.win_fill += m
+                st.win_x[f : f + m] = x[pos:end]
+                st.win_s[f : f + m] = s[pos:end]
+            segs = st.win_segs
+            if segs and segs[-1][1] + segs[-1][2] == i:
+                segs[-1][2] += m
+            else:
+                segs.append([f, i, m])
+            st.win_fill = f + m
             if index + end == (w + 1) * W:
                 self._finish_window()
             pos = end
 
         out: list[SpikeEvent] = []
-        if any_above:  # (a quiet block skips the pulse search altogether)
-            self._pulses(index, x, s, a, np.flatnonzero(above_mask), seg_noise, out)
+        if runs:  # (a quiet block skips the pulse search altogether)
+            self._pulses(index, x, s, a, runs, out)
         # a pulse whose refractory time has passed inside this block is done
-        if st.open is not None and st.open.last_above + cfg.refractory <= index + n - 1:
+        if st.open is not None and st.open.last_above + R <= index + n - 1:
             self._close(out)
-        self._keep_ring(index, x)
+        self._keep_ring(x, s)
         st.next_index = index + n
         return out
+
+    def _runs(self, index: int, pos: int, ab: np.ndarray, noise: NoiseModel, runs: list) -> None:
+        """Split a segment's above-threshold rows ``ab`` into runs (gaps of at most
+        ``refractory``) and extend the pulse mask by each run's [first, last + R]."""
+        R = self.config.refractory
+        if ab.size == 1:
+            firsts = lasts = ab.tolist()
+        else:
+            brk = ((ab[1:] - ab[:-1]) > R).nonzero()[0].tolist()
+            if brk:
+                abl = ab.tolist()
+                firsts = [abl[0]] + [abl[j + 1] for j in brk]
+                lasts = [abl[j] for j in brk] + [abl[-1]]
+            else:
+                firsts, lasts = [int(ab[0])], [int(ab[-1])]
+        ivs = self.state.masked
+        base = index + pos
+        for f, l in zip(firsts, lasts):
+            u0, u1 = base + f, base + l + R + 1
+            if ivs and ivs[-1][1] >= u0:
+                ivs[-1][1] = max(ivs[-1][1], u1)
+            else:
+                ivs.append([u0, u1])
+            runs.append((pos + f, pos + l, noise))
 
     # ------------------------------------------------------- fit window
     def _shift_ring(self, index: int) -> None:
         """Make the ring hold samples [index - fit_pre, index): a gap shifts zeros in."""
         st, P = self.state, self.config.fit_pre
-        if st.ring is None or st.ring.shape != (P, st.channels) or st.next_index is None:
-            st.ring = np.zeros((P, st.channels))
+        if st.ring is None or st.ring.shape != (P, st.channels) or st.ring_s is None or st.next_index is None:
+            st.ring, st.ring_s = np.zeros((P, st.channels)), np.zeros(P)
             return
         jump = index - st.next_index
         if jump > 0 and P:
             keep = max(0, P - jump)
-            ring = np.zeros((P, st.channels))
+            ring, ring_s = np.zeros((P, st.channels)), np.zeros(P)
             if keep:
                 ring[:keep] = st.ring[P - keep:]
-            st.ring = ring
+                ring_s[:keep] = st.ring_s[P - keep:]
+            st.ring, st.ring_s = ring, ring_s
 
-    def _keep_ring(self, index: int, x: np.ndarray) -> None:
+    def _keep_ring(self, x: np.ndarray, s: np.ndarray) -> None:
         st, P = self.state, self.config.fit_pre
         if not P:
             return
         n = x.shape[0]
         if n >= P:
-            st.ring = x[n - P:].copy()
+            st.ring, st.ring_s = x[n - P:].copy(), s[n - P:].copy()
         else:
-            st.ring = np.concatenate([st.ring[n:], x])
+            st.ring, st.ring_s = np.concatenate([st.ring[n:], x]), np.concatenate([st.ring_s[n:], s])
 
-    def _fill(self, op: _OpenPulse, index: int, x: np.ndarray) -> None:
-        """Copy the block's samples that fall in the pulse's fit window."""
+    def _fill(self, op: _OpenPulse, index: int, x: np.ndarray, s: np.ndarray) -> None:
+        """Copy the block's samples (and sums) that fall in the pulse's fit window."""
         if op.win is None:
             return
-        end = op.win_start + op.win.shape[0]
-        a, b = max(op.filled, index, op.win_start), min(end, index + x.shape[0])
+        w0 = op.win_start
+        w1 = w0 + op.win.shape[0] // 2  # (the window's own length: a predecessor's may differ)
+        a, b = max(op.filled, index, w0), min(w1, index + x.shape[0])
         if a < b:
-            op.win[a - op.win_start : b - op.win_start] = x[a - index : b - index]
-        op.filled = max(op.filled, b)
+            C = x.shape[1]
+            op.win[a - w0 : b - w0, :C] = x[a - index : b - index]
+            op.win[a - w0 : b - w0, C] = s[a - index : b - index]
+        op.filled = max(op.filled, b)  # (a gap past the window's end: its missing samples count as 0)
 
-    def _pulses(self, index, x, s, a, above, seg_noise, out) -> None:
-        """Group above-threshold samples into pulses (a loop over runs, not samples)."""
+    def _pulses(self, index, x, s, a, runs, out) -> None:
+        """Group the above-threshold runs into pulses (a loop over runs, not samples)."""
         st = self.state
         R = self.config.refractory
-        # a new pulse starts where the gap to the previous above sample exceeds R
-        brk = (np.flatnonzero(np.diff(above) > R) + 1).tolist()
-        bounds = [0, *brk, above.size]
-        seg_starts = [sn[0] for sn in seg_noise]
-        for b0, b1 in zip(bounds[:-1], bounds[1:]):
-            run = above[b0:b1]
-            p = int(run[np.argmax(a[run])])  # first sample of largest |sum|
-            first, last = int(run[0]) + index, int(run[-1]) + index
+        for first, last, noise in runs:
+            p = first + int(a[first : last + 1].argmax())  # first sample of largest |sum|
             op = st.open
             if op is not None:
-                if first - op.last_above <= R:  # continues the carried pulse
-                    op.last_above = last
+                if first + index - op.last_above <= R:  # continues the carried pulse
+                    op.last_above = last + index
                     if a[p] > op.peak_abs:
-                        self._set_peak(op, index, p, x, s, a, seg_noise, seg_starts)
+                        self._set_peak(op, index, p, x, s, a, noise)
                     continue
                 self._close(out)
-            op = _OpenPulse(last, 0, 0.0, 0.0, (), 0.0, ())
-            self._set_peak(op, index, p, x, s, a, seg_noise, seg_starts)
+            op = _OpenPulse(last + index, 0, 0.0, 0.0, (), 0.0, ())
+            self._set_peak(op, index, p, x, s, a, noise)
             st.open = op
 
-    def _set_peak(self, op, index, p, x, s, a, seg_noise, seg_starts) -> None:
-        seg = seg_noise[bisect.bisect_right(seg_starts, p) - 1]
+    def _set_peak(self, op, index, p, x, s, a, noise) -> None:
         op.peak = index + p
         op.peak_abs = float(a[p])
         op.peak_sum = float(s[p])
         op.peak_values = tuple(x[p].tolist())
-        op.sigma_sum = seg[2]
-        op.sigma_ch = seg[3]
-        op.noise = seg[4]
-        if op.noise is not None and self.fit:
-            # the fit's matrices (and, gated, the noise correlations they come
-            # from) now, while the pulse is open, not in the block that closes
-            # it: that block's latency is then the fit's alone
-            op.noise.matrices(self.config.fit_length)
+        op.sigma_sum = noise.sigma_sum
+        op.sigma_ch = noise.sigma_ch
+        op.noise = noise
+        if not self.fit:
+            return  # (no fit: no fit window either)
+        # the fit's matrices (and, gated, the noise correlations they come
+        # from) now, while the pulse is open, not in the block that closes
+        # it: that block's latency is then the fit's alone
+        noise._fit_consts(self.config.fit_length)
         # (re)capture the fit window around the new peak: its start from the
         # ring (samples before this block) and this block, the rest as it comes
         cfg, st = self.config, self.state
-        P = cfg.fit_pre
-        op.win = np.zeros((cfg.fit_length, st.channels))
+        P, C = cfg.fit_pre, st.channels
+        # the window in the top half; the bottom half is the fit's scratch (_fit)
+        op.win = np.zeros((2 * cfg.fit_length, C + 1))
         op.win_start = op.peak - P
-        from_ring = max(0, P - p)  # window rows that precede this block
-        if from_ring:
-            op.win[:from_ring] = st.ring[P - from_ring:]
+        from_ring = P - p  # window rows that precede this block
+        if from_ring > 0:
+            op.win[:from_ring, :C] = st.ring[P - from_ring:]
+            op.win[:from_ring, C] = st.ring_s[P - from_ring:]
         op.filled = index
-        self._fill(op, index, x)
+        self._fill(op, index, x, s)
 
     def _close(self, out: list[SpikeEvent]) -> None:
         cfg, st = self.config, self.state
@@ -721,13 +898,14 @@ class SpikeDetector:
             if not (v * sign > 0 and abs(v) > k * max(sg, _TINY_SIGMA)):
                 st.rejected += 1
                 return
-        sigma = max(op.sigma_sum, _TINY_SIGMA)
+        # (fitting the pulses that close in one block together, stacked, was
+        # measured: no fewer instructions at 0.1 s blocks, more at 10 ms ones)
         fit, fit_noise, pulse_snr, misfit = self._fit(op)
         out.append(
             SpikeEvent(
                 index=op.peak,
                 amplitudes=op.peak_values,
-                snr=min(op.peak_abs / sigma, 1e300),
+                snr=min(op.peak_abs / max(op.sigma_sum, _TINY_SIGMA), 1e300),
                 noise=op.sigma_sum,
                 channel_noise=op.sigma_ch,
                 fit=fit,
@@ -739,64 +917,75 @@ class SpikeDetector:
         st.emitted += 1
 
     def _fit(self, op: _OpenPulse) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
-        """Matched-filter amplitudes of a closed pulse (see the module docstring)."""
+        """Matched-filter amplitudes of a closed pulse (see the module docstring).
+
+        Per pulse only its own products, on ``Z = [w s]`` (the window with its
+        sum as a last column, captured in the top half of ``op.win``):
+        ``G = M Z`` (into the bottom half), ``Z' (M s)``, ``|M s|^2``, and the
+        residual with its ``M r`` in one product of ``[Z; G]``; the rest are a
+        handful of floats."""
         if not self.fit:
             return (), (), 0.0, 0.0
-        # (this runs once per pulse: a few numpy calls fewer each is what is left to gain)
-        ch_sigma = np.maximum(np.array(op.sigma_ch, dtype=np.float64), _TINY_SIGMA)
-
-        def fallback():
-            return (op.peak_values, tuple(ch_sigma.tolist()),
-                    _snr(np.array(op.peak_values, dtype=np.float64), ch_sigma), 0.0)
-
-        if op.win is None or op.noise is None or op.win.shape[0] != self.config.fit_length:
-            return fallback()  # (a predecessor with another window: its open pulse keeps the peak)
+        C = self.state.channels
+        Lf = self.config.fit_length
+        if op.win is None or op.noise is None or op.win.shape != (2 * Lf, C + 1):
+            return _fallback(op)  # (a predecessor with another window: its open pulse keeps the peak)
         # the part of the window that exists (cut short at the end of a stream)
-        L = min(op.win.shape[0], max(0, op.filled - op.win_start))
+        L = min(Lf, max(0, op.filled - op.win_start))
         j0 = self.config.fit_pre
         if L <= j0:
-            return fallback()
-        w = op.win if L == op.win.shape[0] else np.ascontiguousarray(op.win[:L])
-        s = w[:, 0].copy()
-        for k in range(1, w.shape[1]):
-            s += w[:, k]
-        s_peak = float(s[j0])
+            return _fallback(op)
+        buf = op.win
+        s_peak = float(buf[j0, C])
         if s_peak == 0.0:
-            return fallback()
-        if L == op.win.shape[0]:
-            M, T, b = op.noise.matrices(L)
+            return _fallback(op)
+        if L == Lf:
+            _, M, _b, bC_rows, bC_total, sg, norm = op.noise._fit_consts(L)
         else:  # rare: a truncated window, its own (uncached) matrices
-            M, T, b = NoiseModel(op.noise.sigma_sum, op.noise.sigma_ch, op.noise.rho, op.noise.corr).matrices(L)
-        _, C_rows, C_total = op.noise._channel_cov()
-        sM = M @ s
-        den_raw = float(s @ sM)
-        wsM = sM @ w  # = w' M s
-        num = wsM - b * C_rows
-        den = den_raw - b * C_total
+            buf = np.zeros((2 * L, C + 1))
+            buf[:L] = op.win[:L]
+            nm = NoiseModel(op.noise.sigma_sum, op.noise.sigma_ch, op.noise.rho, op.noise.corr)
+            _, M, _b, bC_rows, bC_total, sg, norm = nm._fit_consts(L)
+        Z = buf[:L]
+        G = buf[L:]
+        np.matmul(M, Z, out=G)  # M w_k, and M s last
+        sM = G[:, C]
+        v = (sM @ Z).tolist()  # w_k' M s, and s' M s last
+        den_raw = v[C]
+        num = [u - c for u, c in zip(v[:C], bC_rows)]
+        den = den_raw - bC_total
         # at very low SNR the noise correction could swamp the template: keep it uncorrected
         if not den > 0.25 * den_raw:
-            num, den = wsM, den_raw
+            num, den = v[:C], den_raw
         if not (den > 0 and math.isfinite(den)):
-            return fallback()
-        fit = num * (s_peak / den)
-        # the template scaled to 1 at the peak, p = s / s_peak, and q = M p = (M s) / s_peak
-        p = s / s_peak
-        q = sM / s_peak
-        gain = math.sqrt(max(float(q @ (T @ q)), 0.0)) / abs(den_raw / (s_peak * s_peak))
+            return _fallback(op)
+        f = s_peak / den
+        fit = [u * f for u in num]
+        # the template scaled to 1 at the peak, p = s / s_peak, and q = M p = (M s) / s_peak:
+        # p' q = den_raw / s_peak^2, and as T M = I - ridge M (M = (T + ridge)^-1),
+        # q' T q = (s' M s - ridge |M s|^2) / s_peak^2 (no product with T)
+        s2 = s_peak * s_peak
+        qTq = (den_raw - FIT_RIDGE * float(sM @ sM)) / s2
+        gain = math.sqrt(max(qTq, 0.0)) / abs(den_raw / s2)
         if not (gain > 0 and math.isfinite(gain)):
-            return fallback()
-        fit_noise = ch_sigma * gain
+            return _fallback(op)
+        fit_noise = [v * gain for v in sg]
         # Is the window one pulse? Then each channel is its share of one shape
         # and the residual is noise: r' M r ~ sigma_k^2 tr(M T) per channel. Two
         # pulses from different places (two fingers within a few ms) have
-        # different splits, and their residual stands out.
-        resid = w - p[:, None] * fit[None, :]  # np.outer(p, fit), without its wrapper
-        rMr = np.add.reduce(resid * (M @ resid), axis=0)  # r_k' M r_k per channel
-        misfit = float(np.add.reduce(rMr / (ch_sigma * ch_sigma))) / (b * w.shape[1])
-        fit_l, noise_l = fit.tolist(), fit_noise.tolist()
-        if not (math.isfinite(misfit) and all(map(math.isfinite, fit_l)) and all(map(math.isfinite, noise_l))):
-            return fallback()
-        return tuple(fit_l), tuple(noise_l), _snr(fit, fit_noise), min(misfit, 1e300)
+        # different splits, and their residual stands out. r = w - p f' =
+        # Z [I; -f'/s_peak] and M r = G [I; -f'/s_peak]: one product of [Z; G].
+        # (The residual is formed before its quadratic form: expanding r' M r
+        # into the window's products would lose the small difference of large
+        # ones at these SNRs.)
+        A = _eye_below(C)
+        A[C] = [-u / s_peak for u in fit]
+        rr = buf @ A
+        rMr = np.add.reduce(rr[:L] * rr[L:], axis=0).tolist()  # r_k' M r_k per channel
+        misfit = sum(r / q for r, q in zip(rMr, norm))
+        if not (math.isfinite(misfit) and all(map(math.isfinite, fit)) and all(map(math.isfinite, fit_noise))):
+            return _fallback(op)
+        return tuple(fit), tuple(fit_noise), _snr(fit, fit_noise), min(misfit, 1e300)
 
     def flush(self) -> list[SpikeEvent]:
         """End of stream: the open pulse, if any, is complete now."""
