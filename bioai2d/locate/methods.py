@@ -1108,6 +1108,22 @@ def _patch(m: ForwardModel, x: float, y: float):
 _NO_CELLS: dict = {}
 
 
+def _horner(c, u: float, v: float, kx: float, ky: float) -> tuple[float, float, float]:
+    """One channel's bicubic patch ``c`` (16 coefficients, row-major in u) at (u, v): the
+    value and its x and y derivatives, by Horner in v, then in u (ForwardModel.evaluate's
+    arithmetic, in Python floats)."""
+    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = c
+    a0 = r00 + v * (r01 + v * (r02 + v * r03))
+    a1 = r10 + v * (r11 + v * (r12 + v * r13))
+    a2 = r20 + v * (r21 + v * (r22 + v * r23))
+    a3 = r30 + v * (r31 + v * (r32 + v * r33))
+    f = a0 + u * (a1 + u * (a2 + u * a3))
+    fx = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
+    fy = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
+          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
+    return f, fx, fy
+
+
 def _gauss_newton_at(m: ForwardModel, x: float, y: float, b, w, wb):
     """At one point: the pulse size A fitted (weighted least squares) and Gauss-Newton's
     normal equations for (x, y, A): ``(A, h00, h01, h02, h11, h12, h22, g0, g1, g2, cost)``.
@@ -1119,42 +1135,10 @@ def _gauss_newton_at(m: ForwardModel, x: float, y: float, b, w, wb):
     form it replaced, term for term and in the same order, so the same bits (``wb``
     is ``w * b``, the numerator's first product)."""
     C, u, v, kx, ky = _patch(m, x, y)
-    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[0]
-    a0 = r00 + v * (r01 + v * (r02 + v * r03))
-    a1 = r10 + v * (r11 + v * (r12 + v * r13))
-    a2 = r20 + v * (r21 + v * (r22 + v * r23))
-    a3 = r30 + v * (r31 + v * (r32 + v * r33))
-    f0 = a0 + u * (a1 + u * (a2 + u * a3))
-    x0 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
-    y0 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
-          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
-    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[1]
-    a0 = r00 + v * (r01 + v * (r02 + v * r03))
-    a1 = r10 + v * (r11 + v * (r12 + v * r13))
-    a2 = r20 + v * (r21 + v * (r22 + v * r23))
-    a3 = r30 + v * (r31 + v * (r32 + v * r33))
-    f1 = a0 + u * (a1 + u * (a2 + u * a3))
-    x1 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
-    y1 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
-          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
-    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[2]
-    a0 = r00 + v * (r01 + v * (r02 + v * r03))
-    a1 = r10 + v * (r11 + v * (r12 + v * r13))
-    a2 = r20 + v * (r21 + v * (r22 + v * r23))
-    a3 = r30 + v * (r31 + v * (r32 + v * r33))
-    f2 = a0 + u * (a1 + u * (a2 + u * a3))
-    x2 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
-    y2 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
-          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
-    (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23, r30, r31, r32, r33) = C[3]
-    a0 = r00 + v * (r01 + v * (r02 + v * r03))
-    a1 = r10 + v * (r11 + v * (r12 + v * r13))
-    a2 = r20 + v * (r21 + v * (r22 + v * r23))
-    a3 = r30 + v * (r31 + v * (r32 + v * r33))
-    f3 = a0 + u * (a1 + u * (a2 + u * a3))
-    x3 = (a1 + u * (2.0 * a2 + 3.0 * u * a3)) * kx
-    y3 = ((r01 + v * (2.0 * r02 + 3.0 * v * r03)) + u * ((r11 + v * (2.0 * r12 + 3.0 * v * r13))
-          + u * ((r21 + v * (2.0 * r22 + 3.0 * v * r23)) + u * (r31 + v * (2.0 * r32 + 3.0 * v * r33))))) * ky
+    f0, x0, y0 = _horner(C[0], u, v, kx, ky)
+    f1, x1, y1 = _horner(C[1], u, v, kx, ky)
+    f2, x2, y2 = _horner(C[2], u, v, kx, ky)
+    f3, x3, y3 = _horner(C[3], u, v, kx, ky)
     b0, b1, b2, b3 = b
     w0, w1, w2, w3 = w
     q0, q1, q2, q3 = w0 * f0, w1 * f1, w2 * f2, w3 * f3

@@ -373,12 +373,7 @@ class Runtime:
             except Exception as exc:
                 self._inline_failed(node, edge, exc)
                 return
-            dt = time.perf_counter() - t0
-            st = node.stats
-            st.calls += 1
-            st.busy_s += dt
-            node.latency.observe(dt)
-            node.failures = 0
+            _booked(node, time.perf_counter() - t0)
         finally:
             self._inline_done(node)
 
@@ -410,12 +405,7 @@ class Runtime:
             except Exception as exc:
                 self._inline_failed(node, edge, exc)
                 return
-            dt = time.perf_counter() - t0
-            st = node.stats
-            st.calls += 1
-            st.busy_s += dt
-            node.latency.observe(dt)
-            node.failures = 0
+            _booked(node, time.perf_counter() - t0)
             for port, m in out:
                 await self._emit(node, port, m)
         finally:
@@ -431,12 +421,7 @@ class Runtime:
             except Exception as exc:
                 await self._recover(node, exc)
                 return
-            dt = time.perf_counter() - item.t0
-            st = node.stats
-            st.calls += 1
-            st.busy_s += dt
-            node.latency.observe(dt)
-            node.failures = 0
+            _booked(node, time.perf_counter() - item.t0)
             for port, m in out:
                 await self._emit(node, port, m)
         finally:
@@ -524,12 +509,7 @@ class Runtime:
         except Exception as exc:
             await self._recover(node, exc)
             return []
-        dt = time.perf_counter() - t0
-        if count:
-            node.stats.calls += 1
-            node.latency.observe(dt)
-        node.stats.busy_s += dt
-        node.failures = 0
+        _booked(node, time.perf_counter() - t0, count)
         return out
 
     # ------------------------------------------------------------- node tasks
@@ -825,6 +805,15 @@ class Runtime:
         self._recompute_demand()
         self.report("", "reload", changed=changed, added=added, removed=removed)
         return True
+
+
+def _booked(node: Node, dt: float, count: bool = True) -> None:
+    """A stage call that returned normally: its time (and, unless a flush, the call) in the node's stats."""
+    if count:
+        node.stats.calls += 1
+        node.latency.observe(dt)
+    node.stats.busy_s += dt
+    node.failures = 0
 
 
 def _make_ctx_profile(config: GraphConfig) -> Any:
