@@ -45,6 +45,7 @@ def test_the_ensemble_is_the_mean_of_its_members(tmp_path, capsys):
     assert np.abs(P[0] - P[1]).max() > 1e-3  # the members really differ
     np.testing.assert_allclose(ens.predict(X), np.mean(P, axis=0), atol=1e-6)
     assert len(ens.meta["members"]) == 3 and ens.features == members[0].features
+    assert ens.meta["training"]["data"] == "simulated" and ens.meta["training"]["ensemble_of"] == 3
     assert json.loads(out.with_suffix(".json").read_text())["model"].startswith("ensemble of 3")
 
 

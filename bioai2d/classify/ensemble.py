@@ -44,6 +44,17 @@ def merged_metadata(metas: list[tuple[Path, dict[str, Any]]]) -> dict[str, Any]:
         "members": [{"file": p.name, "model": m.get("model"), "params": m.get("params"),
                      "training": m.get("training")} for p, m in metas],
     })
+    # what the members were trained on, as one model's "training" says it (the stage and
+    # the README's "trained on simulated data" read it); the details stay per member
+    trainings = [m.get("training") or {} for _, m in metas]
+    kinds = sorted({str(t.get("data", "?")) for t in trainings})
+    meta["training"] = {
+        "data": kinds[0] if len(kinds) == 1 else "mixed",
+        "ensemble_of": len(metas),
+        "seeds": [t.get("seed") for t in trainings],
+        "train_participants": [t.get("train_participants") for t in trainings],
+        "population": [t.get("population") for t in trainings],
+    }
     return meta
 
 
