@@ -51,3 +51,31 @@ def replay_scene_text(csv: Path | str, *, speed: float = 1.0, loop: bool = True,
 def write_replay_scene(path: Path, csv: Path | str, **kw) -> Path:
     path.write_text(replay_scene_text(csv, **kw))
     return path
+
+
+def touchpad_process(repo: Path, tmp_path: Path, name: str, *, duration: float, seed: int, block: float,
+                     start: float = 0.0, check=None, **runtime):
+    """``configs/touchpad.yaml`` in process mode over a generated demo session, with the
+    given ``runtime`` options: (the events file's text, the finished Runtime).
+    ``check(rt)`` runs after build, before the run (e.g. to look at what an option set)."""
+    import asyncio
+    import dataclasses
+
+    from bioai2d.config import load_config
+    from bioai2d.recording import write_recording
+    from bioai2d.runtime import Runtime, for_processing
+    from bioai2d.sensor.demo_recording import generate
+
+    path = tmp_path / "rec.mcap"
+    if not path.exists():
+        rec = generate(duration=duration, seed=seed, start=start)
+        write_recording(path, rec.samples, rec.rate)
+    events = tmp_path / f"events_{name}.jsonl"
+    cfg = for_processing(load_config(repo / "configs" / "touchpad.yaml"), path, events, block=block)
+    cfg = dataclasses.replace(cfg, runtime=cfg.runtime.model_copy(update=runtime))
+    rt = Runtime(cfg)
+    rt.build()
+    if check is not None:
+        check(rt)
+    asyncio.run(rt.run())
+    return events.read_text(), rt

@@ -194,26 +194,16 @@ def test_activity_gating_option_reaches_the_stage_and_changes_no_event(tmp_path,
     # runtime.gate (on by default) lets the spike detector skip the noise
     # correlations of quiet windows; the touchpad scene's events must be the
     # same with it on and off, and the option must really reach the stage.
-    import dataclasses
+    from scenes import touchpad_process
 
-    from bioai2d.recording import write_recording
-    from bioai2d.runtime import for_processing
-    from bioai2d.sensor.demo_recording import generate
-
-    rec = generate(duration=6.0, seed=2, start=2.0)
-    path = tmp_path / "rec.mcap"
-    write_recording(path, rec.samples, rec.rate)
     out = {}
     for gate in (True, False):
-        events = tmp_path / f"events_{gate}.jsonl"
-        cfg = for_processing(load_config(repo / "configs" / "touchpad.yaml"), path, events, block=0.05)
-        cfg = dataclasses.replace(cfg, runtime=cfg.runtime.model_copy(update={"gate": gate}))
-        rt = Runtime(cfg)
-        rt.build()
-        assert rt.nodes["spikes"].stage.gating is gate
-        asyncio.run(rt.run())
+        def check(rt, gate=gate):
+            assert rt.nodes["spikes"].stage.gating is gate
+
+        out[gate], rt = touchpad_process(repo, tmp_path, str(gate), duration=6.0, seed=2, start=2.0, block=0.05,
+                                         check=check, gate=gate)
         assert rt.nodes["spikes"].stage._kernel.gate is gate
-        out[gate] = events.read_text()
     assert out[True].count("\n") > 20
     assert out[True] == out[False]
     assert load_config(repo / "configs" / "touchpad.yaml").runtime.gate is True

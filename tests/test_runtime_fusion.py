@@ -14,7 +14,7 @@ import numpy as np
 from bioai2d import registry
 from bioai2d.config import load_config
 from bioai2d.messages import Message, SampleBlock
-from bioai2d.runtime import Runtime, for_processing
+from bioai2d.runtime import Runtime
 from bioai2d.stage import AsyncTransform, Sink, StageParams, Transform
 from stages import Affine, Collect  # noqa: F401
 
@@ -296,20 +296,12 @@ async def test_hot_swap_of_a_fused_stage_loses_and_duplicates_nothing(tmp_path):
 
 
 def test_process_mode_events_are_identical_with_fusion_on_and_off(tmp_path, repo):
-    from bioai2d.recording import write_recording
-    from bioai2d.sensor.demo_recording import generate
+    from scenes import touchpad_process
 
-    rec = generate(duration=5.0, seed=4)
-    path = tmp_path / "rec.mcap"
-    write_recording(path, rec.samples, rec.rate)
     out = {}
     for fuse in (True, False):
-        events = tmp_path / f"events_{fuse}.jsonl"
-        c = for_processing(load_config(repo / "configs" / "touchpad.yaml"), path, events, block=0.02)
-        c = dataclasses.replace(c, runtime=c.runtime.model_copy(update={"fuse": fuse}))
-        rt = run(c)
+        out[fuse], rt = touchpad_process(repo, tmp_path, str(fuse), duration=5.0, seed=4, block=0.02, fuse=fuse)
         assert rt.nodes["spikes"].fused is fuse and rt.nodes["locator"].fused is fuse
-        out[fuse] = events.read_text()
     assert out[True].count('"topic":"touch"') > 20
     assert out[True] == out[False]
 
