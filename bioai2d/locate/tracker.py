@@ -127,14 +127,20 @@ def _kf_update(x, P, z0: float, z1: float, r00: float, r01: float, r11: float):
     return xn, Pn, like
 
 
-def _mix(ws, models):
-    """``sum w_i x_i`` and ``sum w_i (P_i + d_i d_i^T)``, ``d_i = x_i - x``: a mixture's mean and covariance."""
+def _mean(ws, models) -> tuple[float, float, float, float]:
+    """``sum w_i x_i``: a mixture's mean."""
     m0 = m1 = m2 = m3 = 0.0
     for w, (x, _) in zip(ws, models):
         m0 += w * x[0]
         m1 += w * x[1]
         m2 += w * x[2]
         m3 += w * x[3]
+    return m0, m1, m2, m3
+
+
+def _mix(ws, models):
+    """``sum w_i x_i`` and ``sum w_i (P_i + d_i d_i^T)``, ``d_i = x_i - x``: a mixture's mean and covariance."""
+    m0, m1, m2, m3 = _mean(ws, models)
     c00 = c01 = c02 = c03 = c11 = c12 = c13 = c22 = c23 = c33 = 0.0
     for w, (x, P) in zip(ws, models):
         d0, d1, d2, d3 = x[0] - m0, x[1] - m1, x[2] - m2, x[3] - m3
@@ -155,12 +161,7 @@ def _mix(ws, models):
 def _combine(ws, models):
     """:func:`_mix`'s mean, and of its covariance the position block alone
     (p00, p01, p11): all a track reports."""
-    m0 = m1 = m2 = m3 = 0.0
-    for w, (x, _) in zip(ws, models):
-        m0 += w * x[0]
-        m1 += w * x[1]
-        m2 += w * x[2]
-        m3 += w * x[3]
+    m0, m1, m2, m3 = _mean(ws, models)
     c00 = c01 = c11 = 0.0
     for w, (x, P) in zip(ws, models):
         d0, d1 = x[0] - m0, x[1] - m1
