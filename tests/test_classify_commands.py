@@ -100,8 +100,8 @@ def test_eval_prints_the_table_and_writes_confusion_pngs(recording, tmp_path, ca
     res = tmp_path / "r.json"
     assert main(["eval", "--recording", str(recording), "--png", str(out), "--json", str(res)]) == 0
     text = capsys.readouterr().out
-    assert "Supp. Table 4 analogue" in text and "| default: ensemble of 3 resnet (cwt_freq_force" in text
-    assert "| default | ensemble of 3 resnet |" in text and "context (headline)" in text and "inference ms" in text
+    assert "Supp. Table 4 analogue" in text and "| default: resnet (cwt_freq_force" in text
+    assert "| default | resnet |" in text and "context (headline)" in text and "inference ms" in text
     assert "accuracy against run time" in text and "context 10 s" in text
     for name in ("default_joint.png", "default_gesture.png", "default_emotion.png"):
         data = (out / name).read_bytes()
