@@ -173,3 +173,15 @@ class SplitSource(Source):
 
 
 registry.register("t_split", SplitSource)
+
+
+#: A graph whose ``bad`` stage raises on every 4th block beside a ``good`` twin: the
+#: supervision tests (tests/test_runtime.py, and fused in tests/test_runtime_fusion.py).
+FAILING_SCENE = """
+nodes:
+  source: {plugin: t_ramp, params: {blocks: 30}}
+  bad: {plugin: t_affine, inputs: {samples: source.samples}, params: {fail_every: 4}}
+  good: {plugin: t_affine, inputs: {samples: source.samples}}
+  sink: {plugin: t_collect, inputs: {events: [bad.out, good.out]}}
+runtime: {backoff_initial: 0.01, backoff_max: 0.04}
+"""

@@ -82,15 +82,9 @@ async def test_prune_off_runs_everything(tmp_path):
 
 
 async def test_failing_stage_is_restarted_with_backoff_and_reported(tmp_path):
-    text = """
-    nodes:
-      source: {plugin: t_ramp, params: {blocks: 30}}
-      bad: {plugin: t_affine, inputs: {samples: source.samples}, params: {fail_every: 4}}
-      good: {plugin: t_affine, inputs: {samples: source.samples}}
-      sink: {plugin: t_collect, inputs: {events: [bad.out, good.out]}}
-    runtime: {backoff_initial: 0.01, backoff_max: 0.04}
-    """
-    rt = Runtime(cfg(tmp_path, text))
+    from stages import FAILING_SCENE
+
+    rt = Runtime(cfg(tmp_path, FAILING_SCENE))
     rt.build()
     await rt.run()
     sink = Collect.instances["sink"]

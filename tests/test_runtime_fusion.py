@@ -16,7 +16,7 @@ from bioai2d.config import load_config
 from bioai2d.messages import Message, SampleBlock
 from bioai2d.runtime import Runtime
 from bioai2d.stage import AsyncTransform, Sink, StageParams, Transform
-from stages import Affine, Collect  # noqa: F401
+from stages import FAILING_SCENE, Affine, Collect  # noqa: F401
 
 
 class Tail(Transform):
@@ -179,20 +179,10 @@ def test_what_is_not_fused(tmp_path):
     assert not any(n.fused for n in rt.nodes.values())
 
 
-FAILING = """
-nodes:
-  source: {plugin: t_ramp, params: {blocks: 30}}
-  bad: {plugin: t_affine, inputs: {samples: source.samples}, params: {fail_every: 4}}
-  good: {plugin: t_affine, inputs: {samples: source.samples}}
-  sink: {plugin: t_collect, inputs: {events: [bad.out, good.out]}}
-runtime: {backoff_initial: 0.01, backoff_max: 0.04}
-"""
-
-
 def test_a_fused_stage_that_raises_is_restarted_by_its_own_task_and_the_rest_keeps_running(tmp_path):
     got = {}
     for fuse in (False, True):
-        rt = run(cfg(tmp_path, FAILING, fuse=fuse))
+        rt = run(cfg(tmp_path, FAILING_SCENE, fuse=fuse))
         assert rt.nodes["bad"].fused is fuse
         sink = Collect.instances["sink"]
         errors = [s for s in sink.status if s.kind == "error" and s.node == "bad"]
