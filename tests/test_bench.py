@@ -51,7 +51,7 @@ def test_bench_scenes_runs_and_writes_its_figure(tmp_path, capsys):
     assert bench.main(["scenes", "--scenes", "touchpad", "--duration", "3", "--repeats", "1",
                        "--no-command", "--png", str(png)]) == 0
     out = capsys.readouterr().out
-    for what in ("touched", "idle", "gate off", "prune+gate off", "floor", "per-stage"):
+    for what in ("touched", "idle", "gate off", "prune+gate off", "floor", "per-stage", "us per pulse"):
         assert what in out
     assert read_png(png).shape[2] == 3
 
@@ -73,3 +73,29 @@ def test_proc_readers_on_this_process():
 
     assert _proc_cpu(os.getpid()) > 0
     assert 10 < _proc_hwm(os.getpid()) < 10_000
+
+
+def test_wake_up_floor_worker_runs_and_is_measured():
+    from bioai2d.bench.live import _proc_state, measure_floor
+
+    for work in ("none", "bandpass"):
+        r = measure_floor(0.01, work, seconds=0.5, warmup=0.3)
+        assert r["cpu_pct"] > 0 and r["rss_mb"] > 10
+    assert _proc_state(os.getpid()) in ("R", "S")
+
+
+def test_cpu_measurement_refuses_a_process_that_died(tmp_path):
+    import subprocess
+    import sys
+
+    import pytest
+
+    from bioai2d.bench.live import _measure_pid
+    from bioai2d.errors import Bioai2dError
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])  # exits at once, not reaped until wait()
+    try:
+        with pytest.raises(Bioai2dError, match="exited"):
+            _measure_pid(p.pid, lambda: None, seconds=0.3, warmup=0.3)
+    finally:
+        p.wait()

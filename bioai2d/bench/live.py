@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import Bioai2dError
 from .common import load_average, quiet_logs, recordings, scene_path, table
 
 #: The websocket client, run in its own process: prints "ready" once
@@ -360,6 +361,63 @@ def serve_worker(argv: list[str]) -> int:
     return asyncio.run(_serve(cfg, overrides))
 
 
+def floor_worker(block: float, work: str) -> int:
+    """``python -m bioai2d.bench.live --floor BLOCK WORK``: the machine's own price of a wake-up.
+
+    An event loop woken once per ``block`` seconds the way the replay source
+    paces itself (``asyncio.sleep`` to each block's due time), doing nothing
+    (``none``) or filtering one 4 x 10 kHz block with the scenes' bandpass
+    (``bandpass``, the stage's kernel). What the daemon costs beyond these is
+    the pipeline's own work; what these cost is the machine's (on the shared
+    development VM, the first numpy call after a 10 ms sleep takes 10-30x its
+    warm time: docs/bench.md)."""
+    from ..dsp.bandpass import BandpassFilter
+
+    rate = 10000.0
+    x = np.random.default_rng(0).normal(0.0, 1e-3, size=(max(1, int(round(block * rate))), 4))
+    filt = BandpassFilter(rate, 50.0, 600.0, 4) if work == "bandpass" else None
+
+    async def run() -> None:
+        loop = asyncio.get_running_loop()
+        due = loop.time()
+        while True:
+            due += block
+            while (wait := due - loop.time()) > 0:
+                await asyncio.sleep(wait)
+            if filt is not None:
+                filt.process(x)
+
+    asyncio.run(run())
+    return 0
+
+
+def _measure_pid(pid: int, ready, seconds: float, warmup: float) -> tuple[float, float]:
+    """CPU % of one core of process ``pid`` over ``seconds`` after ``warmup``, and its peak RSS (MB)."""
+    ready()
+    time.sleep(warmup)
+    c0, t0 = _proc_cpu(pid), time.monotonic()
+    time.sleep(seconds)
+    c1, t1 = _proc_cpu(pid), time.monotonic()
+    # (a process that died meanwhile is a zombie whose /proc still reads: its
+    # CPU would be a figure of nothing)
+    if _proc_state(pid) in ("Z", "X"):
+        raise Bioai2dError(f"bench cpu: the measured process {pid} exited during the measurement")
+    return (c1 - c0) / (t1 - t0) * 100.0, _proc_hwm(pid)
+
+
+def _proc_state(pid: int) -> str:
+    return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+
+
+def measure_floor(block: float, work: str, seconds: float, warmup: float = 3.0) -> dict[str, float]:
+    worker = subprocess.Popen([sys.executable, "-m", "bioai2d.bench.live", "--floor", str(block), work])
+    try:
+        cpu, hwm = _measure_pid(worker.pid, lambda: None, seconds, warmup)
+    finally:
+        _stop(worker)
+    return {"cpu_pct": cpu, "rss_mb": hwm}
+
+
 def measure_cpu(config: Path, rec: Path, topics, seconds: float, warmup: float = 3.0, block: float = 0.01,
                 prune: bool = True, gate: bool = True, fuse: bool = True) -> dict[str, float]:
     port = free_port()
@@ -368,17 +426,12 @@ def measure_cpu(config: Path, rec: Path, topics, seconds: float, warmup: float =
                               stderr=subprocess.DEVNULL)
     client = Client(port, topics, rec.parent)
     try:
-        client.wait_ready()
-        time.sleep(warmup)
-        c0, t0 = _proc_cpu(daemon.pid), time.monotonic()
-        time.sleep(seconds)
-        c1, t1 = _proc_cpu(daemon.pid), time.monotonic()
-        hwm = _proc_hwm(daemon.pid)
+        cpu, hwm = _measure_pid(daemon.pid, client.wait_ready, seconds, warmup)
         client_cpu = _proc_cpu(client.pid)
     finally:
         client.stop()
         _stop(daemon)
-    return {"cpu_pct": (c1 - c0) / (t1 - t0) * 100.0, "rss_mb": hwm, "client_cpu_s": client_cpu}
+    return {"cpu_pct": cpu, "rss_mb": hwm, "client_cpu_s": client_cpu}
 
 
 def bench_cpu(seconds: float = 10.0, warmup: float = 3.0, seed: int = 0,
@@ -406,21 +459,48 @@ def bench_cpu(seconds: float = 10.0, warmup: float = 3.0, seed: int = 0,
                 res[(scene, load, ",".join(tops), prune, gate)] = r
             else:  # (not a 5-tuple key: bench all reads those as the default runs)
                 res[f"{scene} {load} {','.join(tops)} fusion off"] = r
-            rows.append([scene, load, ",".join(tops), "on" if prune else "off", "on" if gate else "off",
+            rows.append([scene, load, ",".join(tops), 10, "on" if prune else "off", "on" if gate else "off",
                          "on" if fuse else "off", r["cpu_pct"], r["rss_mb"]])
+        # The cost is per wake-up, not per sample: the idle daemon at longer
+        # blocks, and the machine's own price of a wake-up at each block length
+        # (an event loop that only sleeps, or filters one block per wake)
+        floors = []
+        for ms in FLOOR_BLOCKS_MS:
+            if ms != 10:
+                r = measure_cpu(scene_path("touchpad"), paths["idle"], topics["touchpad"], seconds, warmup,
+                                block=ms / 1e3)
+                res[f"touchpad idle {ms} ms blocks"] = r
+                rows.append(["touchpad", "idle", ",".join(topics["touchpad"]), ms, "on", "on", "on",
+                             r["cpu_pct"], r["rss_mb"]])
+            for work in ("none", "bandpass"):
+                f = measure_floor(ms / 1e3, work, seconds, warmup)
+                res[f"floor {ms} ms {work}"] = f  # (a string key: bench all reads tuple keys as daemon runs)
+                floors.append([f"event loop, wakes every {ms} ms", "nothing" if work == "none" else
+                               "one bandpass block", f["cpu_pct"]])
     res["load_after"] = load_average()
-    print(table(f"bench cpu: `bioai2d run` live at 10 kHz (10 ms replay blocks), a websocket client subscribed; "
-                f"CPU % of one core over {seconds:g} s after {warmup:g} s warm-up, peak RSS "
+    print(table(f"bench cpu: `bioai2d run` live at 10 kHz (replay blocks of the given ms), a websocket client "
+                f"subscribed; CPU % of one core over {seconds:g} s after {warmup:g} s warm-up, peak RSS "
                 f"(load average {res['load_before']} -> {res['load_after']})",
-                ["scene", "load", "client topics", "prune", "gate", "fuse", "CPU %", "peak RSS MB"], rows))
+                ["scene", "load", "client topics", "block ms", "prune", "gate", "fuse", "CPU %", "peak RSS MB"], rows))
+    print()
+    print(table("the machine's price of a wake-up, measured the same way (what the daemon costs beyond "
+                "these is its own work)", ["process", "per wake", "CPU %"], floors))
     if png:
         from .common import bar_png
 
-        bar_png(png, "live CPU % of one core (red = 3 %)",
-                [f"{r[0]} {r[1]} {r[2]} p{r[3]} g{r[4]} f{r[5]}" for r in rows], [r[6] for r in rows], " %", target=3.0)
+        labels = [f"{r[0]} {r[1]} {r[2]} {r[3]}ms p{r[4]} g{r[5]} f{r[6]}" for r in rows]
+        labels += [f"floor: {r[0][len('event loop, '):]}, {r[1]}" for r in floors]
+        bar_png(png, "live CPU % of one core (red = 3 %)", labels, [r[7] for r in rows] + [r[2] for r in floors],
+                " %", target=3.0)
         print(f"wrote {png}")
     return res
 
 
+#: Block lengths (ms) at which ``bench cpu`` runs the idle daemon and the wake-up floors.
+FLOOR_BLOCKS_MS = (10, 20, 50)
+
+
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--floor"]:
+        sys.exit(floor_worker(float(sys.argv[2]), sys.argv[3]))
     sys.exit(serve_worker(sys.argv[1:]))

@@ -54,7 +54,9 @@ def run_graph(cfg, repeats: int) -> dict[str, Any]:
         asyncio.run(rt.run())
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
         if k and dt < best["s"]:  # run 0 warms the replay's cache and the imports
-            best = {"s": dt, "cpu_s": dc, "stages": {n: v["busy_s"] for n, v in rt.snapshot().items()}}
+            snap = rt.snapshot()
+            best = {"s": dt, "cpu_s": dc, "stages": {n: v["busy_s"] for n, v in snap.items()},
+                    "pulses": snap["spikes"]["emitted"] if "spikes" in snap else 0}
     return best
 
 
@@ -133,6 +135,15 @@ def _bench_scenes(scenes, duration, block, repeats, command, variants, png, seed
           + (f"; the touchpad scene (touched) takes {tp['s'] / floor:.1f}x the floor" if tp else ""))
     if tp:
         res["touchpad_over_floor"] = tp["s"] / floor
+    idle = res.get(("touchpad", "idle", "default"))
+    if tp and idle and tp["pulses"]:
+        # What a pulse costs and what 500x would leave it: the idle run is the
+        # same front end with no pulses, so the difference is the pulses' own work
+        per = (tp["s"] - idle["s"]) / tp["pulses"]
+        budget = (duration / 500.0 - idle["s"]) / tp["pulses"]
+        res["touchpad_per_pulse_s"], res["touchpad_pulse_budget_s"] = per, budget
+        print(f"touchpad, touched: {tp['pulses']} pulses; each costs {per * 1e6:.0f} us beyond the idle run "
+              f"({idle['s'] * 1e3:.0f} ms); 500x real time would leave {budget * 1e6:.0f} us per pulse")
     if png:
         from .common import bar_png
 
