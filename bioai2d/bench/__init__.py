@@ -86,7 +86,7 @@ def main(argv: list[str]) -> int:
     p = sub.add_parser("latency", help="live: block arrival at the source -> event at a websocket client")
     p.add_argument("--scene", default="touchpad")
     p.add_argument("--blocks-ms", default="1,10")
-    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--seconds", type=float, default=60.0, help="seconds of touched signal per block length (~18 touches/s: 60 s gives ~1100 events, so the p99 is not a handful of them)")
     p.add_argument("--png", default="bench_latency.png")
     p.add_argument("--no-gate", action="store_true", help="activity gating off")
     p = sub.add_parser("cpu", help="live: CPU per second of signal idle and touched, peak RSS, pruning and gating")

@@ -255,7 +255,7 @@ async def _live(cfg, key: str, port: int, seconds: float, tmp: str) -> str:
     return text
 
 
-def bench_latency(scene: str = "touchpad", blocks_ms=(1.0, 10.0), seconds: float = 20.0, seed: int = 1,
+def bench_latency(scene: str = "touchpad", blocks_ms=(1.0, 10.0), seconds: float = 60.0, seed: int = 1,
                   png: str | Path | None = "bench_latency.png", gate: bool = True,
                   fuse: bool = True) -> dict[str, Any]:
     """``fuse=False`` turns the runtime's fusion off (``runtime: {fuse: false}``), to measure what it saves."""
