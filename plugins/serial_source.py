@@ -11,7 +11,9 @@ descriptor is watched with ``loop.add_reader``. Each read takes at most
 :data:`READ_SIZE` bytes (parsing them costs well under a millisecond), and
 after a short read the reader pauses ``poll`` seconds so that bytes
 accumulate into fewer, larger reads (a 10 kHz stream would otherwise wake the
-loop a thousand times a second). Reading goes on while ``emit`` waits on a
+loop a thousand times a second), cut short so that no more than
+:data:`PAUSE_BYTES` wait in the kernel meanwhile (a tty read takes at most 4 kB,
+so longer pauses would fall behind the device for good). Reading goes on while ``emit`` waits on a
 slow graph: the samples queue up to ``max_buffer`` seconds, beyond which the
 oldest are dropped as an explicit ``overrun`` gap, so the port's small kernel
 buffer never overflows unseen.
@@ -62,6 +64,19 @@ from bioai2d.stage import EmitFn, Source, StageContext, StageParams
 #: Largest single read. ~90 binary frames: parsing them takes a few hundred
 #: microseconds, so one read callback never holds the loop near 1 ms.
 READ_SIZE = 8192
+#: A read of a tty returns at most its line discipline's buffer (4095 bytes on
+#: Linux), however much more is waiting. A read that long may have left bytes
+#: behind, so the next one follows at once.
+TTY_READ_MAX = 4095
+#: Bytes the reader lets pile up in the kernel during one pause, at most: the
+#: pause after a read is cut to what this many bytes take to arrive, at the rate
+#: the last read's bytes came in. Half of what a pty holds for a reader that is
+#: not reading (18 kB; a USB serial port's tty buffers up to 64 kB), so that a
+#: long ``poll`` and a fast stream (line mode at 10 kHz is ~0.4 MB/s) never
+#: leave the device more than it can keep.
+PAUSE_BYTES = 8192
+#: The pause after the first read of a burst, whose rate is not known yet (s).
+FIRST_PAUSE = 0.005
 #: Bytes with no valid frame that count as garbage whatever the frame count
 #: (binary garbage without delimiters is one "oversize" frame per ~4 KB).
 GARBAGE_BYTES = 16384
@@ -161,7 +176,8 @@ class SerialSource(Source):
         stall_timeout: float = Field(2.0, gt=0, allow_inf_nan=False, description="connected but silent this long: 'stalled'")
         poll: float = Field(
             0.005, ge=0, le=0.05, allow_inf_nan=False,
-            description="pause after a short read so bytes batch up (s); 0 = read as soon as bytes arrive",
+            description="pause after a short read so bytes batch up (s), cut to what 8 kB take to arrive "
+                        "(a tty read takes at most 4 kB); 0 = read as soon as bytes arrive",
         )
 
         @field_validator("channels")
@@ -216,6 +232,7 @@ class SerialSource(Source):
         self.device: str | None = None  # the path actually opened
         self._reading = False
         self._poll_handle: asyncio.TimerHandle | None = None
+        self._last_read: float | None = None  # when the last paced read returned bytes
         self._lost: str | None = None
         self._sync_pending = False
         self._fatal: StageError | None = None
@@ -431,6 +448,7 @@ class SerialSource(Source):
 
     def _start_reading(self) -> None:
         """Watch the port for bytes (while the device is quiet, and always with ``poll == 0``)."""
+        self._last_read = None  # (a new burst: its rate is measured afresh)
         if self._fd is not None and not self._reading:
             asyncio.get_running_loop().add_reader(self._fd, self._on_readable)
             self._reading = True
@@ -487,10 +505,22 @@ class SerialSource(Source):
         if data and self.params.poll > 0:
             # Streaming: read again after `poll` while the kernel buffers the
             # bytes: one timer per read, instead of a wakeup per USB packet.
-            delay = 0.0 if len(data) == READ_SIZE else self.params.poll
-            self._poll_handle = asyncio.get_running_loop().call_later(delay, self._read)
+            self._poll_handle = asyncio.get_running_loop().call_later(self._pause(len(data)), self._read)
         else:
             self._start_reading()  # quiet (or poll == 0): sleep until bytes arrive
+
+    def _pause(self, got: int) -> float:
+        """Seconds until the next paced read: ``poll``, but never so long that
+        more than :data:`PAUSE_BYTES` pile up in the kernel at the rate the
+        last read's bytes came in (0 after a full read: more are waiting)."""
+        now = time.monotonic()
+        last, self._last_read = self._last_read, now
+        if got >= min(READ_SIZE, TTY_READ_MAX):
+            return 0.0
+        if last is None:  # (the first read of a burst: its rate is not known yet)
+            return min(self.params.poll, FIRST_PAUSE)
+        dt = now - last
+        return min(self.params.poll, PAUSE_BYTES * dt / got) if dt > 0 else 0.0
 
     def _process(self, data: bytes) -> None:
         now = time.monotonic()

@@ -145,3 +145,15 @@ async def test_emulator_unplug_and_replug_each_connection_is_exactly_the_recordi
     assert [g.reason for g in gaps if g.reason == "reconnect"] and all(g.missing >= 0 for g in gaps)
     for d in synced[1:]:  # every replug jumped the index forward: time stays the sample index
         assert d["gap"] > 0
+
+
+def test_a_long_read_pause_loses_nothing_from_a_device_at_full_rate():
+    """``poll`` may ask for pauses (up to 50 ms) longer than a tty can buffer a 10 kHz, 24-bit
+    stream for (the emulator, like a device, drops frames the pty cannot take): the reader cuts
+    its pause to the measured byte rate, so every frame arrives, in fewer reads than frames."""
+    from bioai2d.serialbench import bench_serial
+
+    r = bench_serial(seconds=3.0, poll=0.05, warmup=0.5)
+    assert r["emulator_frames"] > 2000  # (the stream ran: ~1000 frames a second)
+    assert r["lost_frames"] == 0 and r["gaps"] == 0 and r["corrupt"] == 0
+    assert 0 < r["reads_per_s"] < r["frames_per_s"]
