@@ -35,8 +35,12 @@ nodes:
   locator:
     plugin: locator
     inputs: {spike: spikes.spike}
-    # posterior mean around the ML fit (docs/locate.md): the most accurate method; ~0.1-0.5 ms per spike
-    params: {method: bayes}
+    # Here the touches are for display: the dog acts on gesture and emotion, so
+    # maximum likelihood (34 us per spike, 3.8 mm RMSE over the pad at SNR 300)
+    # rather than bayes (120 us, 3.1 mm, most of the difference at the rim):
+    # the scene runs at 72-80x real time against 62-63x (bench scenes, one run).
+    # --set locator.method=bayes for the most accurate positions (docs/locate.md).
+    params: {method: ml}
   classifier:
     plugin: classifier
     inputs: {samples: filter.filtered}
