@@ -99,3 +99,16 @@ def test_cpu_measurement_refuses_a_process_that_died(tmp_path):
             _measure_pid(p.pid, lambda: None, seconds=0.3, warmup=0.3)
     finally:
         p.wait()
+
+
+def test_cpu_of_the_real_daemon_with_a_real_client(tmp_path):
+    """`bench cpu`'s one run: `bioai2d run`'s code path in a subprocess, a websocket client subscribed."""
+    from bioai2d.bench.common import recordings, scene_path
+    from bioai2d.bench.live import measure_cpu
+    from bioai2d.recording import write_recording
+
+    r = recordings(3.0)["idle"]
+    rec = tmp_path / "idle.mcap"
+    write_recording(rec, r.samples, r.rate)
+    got = measure_cpu(scene_path("touchpad"), rec, ["touch"], seconds=0.5, warmup=0.5)
+    assert got["cpu_pct"] > 0 and got["rss_mb"] > 50
