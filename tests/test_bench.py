@@ -78,9 +78,14 @@ def test_proc_readers_on_this_process():
 def test_wake_up_floor_worker_runs_and_is_measured():
     from bioai2d.bench.live import _proc_state, measure_floor
 
+    # (alive through the measurement, or it raises; CPU is counted in 10 ms ticks,
+    # so half a second of a loop at a few % may read 0)
+    rss = {}
     for work in ("none", "bandpass"):
         r = measure_floor(0.01, work, seconds=0.5, warmup=0.3)
-        assert r["cpu_pct"] > 0 and r["rss_mb"] > 10
+        assert r["cpu_pct"] >= 0
+        rss[work] = r["rss_mb"]
+    assert rss["bandpass"] > 30 and rss["none"] > 10  # (the bandpass worker has numpy and scipy.signal loaded)
     assert _proc_state(os.getpid()) in ("R", "S")
 
 

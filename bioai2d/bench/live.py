@@ -348,14 +348,16 @@ def _proc_hwm(pid: int) -> float:
 
 def serve_worker(argv: list[str]) -> int:
     """``python -m bioai2d.bench.live CONFIG REC PORT BLOCK PRUNE GATE [FUSE]``: ``bioai2d run`` on CONFIG
-    with its replay reading REC, the websocket on PORT, runtime prune/gate/fuse as given (1 or 0)."""
+    with its source replaced by a real-time replay of REC (looping, in BLOCK-second blocks), the
+    websocket on PORT, runtime prune/gate/fuse as given (1 or 0)."""
     from ..cli import _serve
     from ..config import load_config
+    from ..runtime.process import with_replay
 
     config, rec, port, block, prune, gate, *rest = argv
     fuse = rest[0] if rest else "1"
-    overrides = [f"source.path={rec}", f"source.block={block}", f"ws.port={port}"]
-    cfg = load_config(config, overrides)
+    overrides = [f"ws.port={port}"]
+    cfg = with_replay(load_config(config, overrides), rec, speed=1.0, block=float(block), loop=True)
     cfg = dataclasses.replace(cfg, runtime=cfg.runtime.model_copy(
         update={"prune": prune == "1", "gate": gate == "1", "fuse": fuse == "1", "watch": False}))
     return asyncio.run(_serve(cfg, overrides))
