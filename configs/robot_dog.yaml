@@ -20,9 +20,11 @@
 # for a local llama.cpp / Ollama server without a key see backends.openai below.
 nodes:
   source:
-    plugin: replay
+    # the pad simulated (scenarios/demo.yaml, as configs/demo.yaml), so the scene
+    # runs from a fresh clone; for a recording: plugin: replay, params: {path: REC, loop: true}
+    plugin: simulator
     params:
-      path: ../data/demo.csv
+      scenario: ../scenarios/demo.yaml
       speed: 1.0
       loop: true
       block: 0.01

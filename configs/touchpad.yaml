@@ -1,12 +1,14 @@
 # The touchpad scene: publishes touch, swipe and track events (no spikes, no
 # classifier), so everything a touchpad does not need is never computed.
-# Live it reads the replay below; `bioai2d process configs/touchpad.yaml
+# Live it plays the simulated pad below; `bioai2d process configs/touchpad.yaml
 # --input REC --out EVENTS.jsonl` runs the same graph over any recording.
 nodes:
   source:
-    plugin: replay
+    # the pad simulated (scenarios/demo.yaml, as configs/demo.yaml), so the scene
+    # runs from a fresh clone; for a recording: plugin: replay, params: {path: REC, loop: true}
+    plugin: simulator
     params:
-      path: ../data/demo.csv
+      scenario: ../scenarios/demo.yaml
       speed: 1.0
       loop: true
       block: 0.01
