@@ -154,11 +154,13 @@ def scene(tmp_path, csv, *, speed, loop, order=4, watch=False):
 
 
 class Daemon:
-    def __init__(self, config: Path):
+    def __init__(self, config: Path, *overrides: str, port_file: Path | None = None):
         self.config = config
-        self.port_file = config.parent / "ws.port"
+        self.port_file = port_file or config.parent / "ws.port"
+        sets = [a for o in overrides for a in ("--set", o)]
         self.proc = subprocess.Popen(
-            [*BIN, "run", str(config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=config.parent
+            [*BIN, "run", str(config), *sets], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=config.parent,
         )
 
     async def port(self, timeout=20.0) -> int:
@@ -193,6 +195,25 @@ async def subscribe(ws, topics):
         msg = await recv_json(ws)
         if msg.get("op") == "subscribed":
             return msg
+
+
+@pytest.mark.parametrize("scene", ["touchpad", "robot_dog"])
+async def test_stock_scene_runs_as_shipped_from_a_clone(scene, tmp_path):
+    """`bioai2d run configs/SCENE.yaml` with nothing but the repository (no generated file, no
+    hardware): its own source plays, and a real client gets touches."""
+    port_file = tmp_path / "ws.port"
+    d = Daemon(REPO / "configs" / f"{scene}.yaml", "ws.port=0", f"ws.port_file={port_file}", port_file=port_file)
+    try:
+        async with connect(f"ws://127.0.0.1:{await d.port()}") as ws:
+            await subscribe(ws, ["touch"])
+            touches = 0
+            while touches < 5:
+                msg = await recv_json(ws, timeout=30)
+                touches += msg.get("topic") == "touch"
+        d.signal(signal.SIGTERM)
+        assert d.wait() == 0
+    finally:
+        d.kill()
 
 
 async def test_live_daemon_publishes_touches_to_a_websocket_client(recording, tmp_path):
