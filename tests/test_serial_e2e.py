@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from bioai2d.config import load_config
 from bioai2d.runtime import Runtime
@@ -147,13 +148,16 @@ async def test_emulator_unplug_and_replug_each_connection_is_exactly_the_recordi
         assert d["gap"] > 0
 
 
-def test_a_long_read_pause_loses_nothing_from_a_device_at_full_rate():
-    """``poll`` may ask for pauses (up to 50 ms) longer than a tty can buffer a 10 kHz, 24-bit
-    stream for (the emulator, like a device, drops frames the pty cannot take): the reader cuts
-    its pause to the measured byte rate, so every frame arrives, in fewer reads than frames."""
+@pytest.mark.parametrize("mode", ["binary", "line"])
+def test_a_long_read_pause_loses_nothing_from_a_device_at_full_rate(mode):
+    """``poll`` may ask for pauses (up to 50 ms) in which a 10 kHz stream brings more than one tty
+    read takes (4 kB) and, in line mode (~0.4 MB/s), more than the pty holds; the emulator, like a
+    device, drops what the pty cannot take. The reader reads again at once after a 4 kB read and
+    cuts its pause to the measured byte rate, so every frame arrives, in fewer reads than frames
+    (before: a quarter of the binary frames lost, and a few lines in line mode)."""
     from bioai2d.serialbench import bench_serial
 
-    r = bench_serial(seconds=3.0, poll=0.05, warmup=0.5)
-    assert r["emulator_frames"] > 2000  # (the stream ran: ~1000 frames a second)
+    r = bench_serial(seconds=3.0, poll=0.05, warmup=0.5, mode=mode)
+    assert r["emulator_frames"] > 2000  # (the stream ran: ~1000 frames or ~10000 lines a second)
     assert r["lost_frames"] == 0 and r["gaps"] == 0 and r["corrupt"] == 0
     assert 0 < r["reads_per_s"] < r["frames_per_s"]
