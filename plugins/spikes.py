@@ -1,7 +1,11 @@
-"""Spike detector stage: the seed's "valid peaks" on the bandpassed channels.
+"""Spike detector stage: the seed's "valid peaks", or template pursuit for dense trains.
 
-A thin adapter over :class:`bioai2d.dsp.spikes.SpikeDetector` (see there for
-the algorithm). Millisecond parameters are turned into samples at the first
+A thin adapter over :class:`bioai2d.dsp.spikes.SpikeDetector` (``method:
+peaks``, the seed's way: threshold crossings, a refractory time) or
+:class:`bioai2d.dsp.trains.TrainDetector` (``method: train``: the pad's
+filtered pulse shape fitted to every pulse and its neighbours jointly, so
+that pulses 5 ms apart, or two fingers' pulses overlapping, are found and
+measured one by one; see there for the algorithm). Millisecond parameters are turned into samples at the first
 block, when the rate is known. Emits one :class:`~bioai2d.messages.Spike` per
 valid pulse, at its peak sample index, its ``amplitudes`` the matched-filter
 estimate over the pulse (``amplitudes: fit``, the default) or the channel
@@ -18,9 +22,10 @@ import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from bioai2d.dsp.spikes import DetectorConfig, DetectorState, SpikeDetector as _Kernel, SpikeEvent
+from bioai2d.dsp.trains import TrainConfig, TrainDetector, TrainState
 from bioai2d.errors import InputError
 from bioai2d.messages import Message, SampleBlock, Spike
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
@@ -31,8 +36,8 @@ class DetectorHandover:
     """What a SpikeDetector hands its successor: rate, config and a private copy of its state."""
 
     rate: float
-    config: DetectorConfig
-    state: DetectorState
+    config: DetectorConfig | TrainConfig
+    state: DetectorState | TrainState
 
 
 def _peak_snr(e: SpikeEvent) -> float:
@@ -50,6 +55,11 @@ class SpikeDetector(Transform):
     outputs: ClassVar[dict[str, type[Message]]] = {"spike": Spike}
 
     class Params(StageParams):
+        method: Literal["peaks", "train"] = Field(
+            "peaks",
+            description="peaks: threshold crossings with a refractory time (sparse touches); "
+            "train: template pursuit with a joint fit of neighbours (dense trains, two fingers)",
+        )
         threshold: float = Field(
             5.0, gt=0, allow_inf_nan=False, description="detection threshold on |sum|, in noise sigmas"
         )
@@ -83,6 +93,32 @@ class SpikeDetector(Transform):
             3.0, ge=0, le=1000, allow_inf_nan=False,
             description="matched-filter window after the peak (ms; at most refractory_ms)",
         )
+        # method: train
+        band_hz: tuple[float, float] = Field(
+            (50.0, 600.0),
+            description="train: the upstream bandpass stage's low and high edges (Hz); "
+            "the templates are that filter's response to a pulse",
+        )
+        band_order: int = Field(4, ge=1, le=12, description="train: the upstream bandpass stage's order")
+        hop_ms: float = Field(
+            20.0, gt=0, le=1000, allow_inf_nan=False,
+            description="train: pulses are committed in hops of this length (ms)",
+        )
+        lookahead_ms: float = Field(
+            12.0, gt=0, le=1000, allow_inf_nan=False,
+            description="train: samples after a hop a fit waits for (ms; the latency, with the hop)",
+        )
+        max_pulses: int = Field(
+            24, ge=1, le=200, description="train: most pulses fitted at once (more: counted in overflow)"
+        )
+
+        @field_validator("band_hz")
+        @classmethod
+        def _band(cls, v: tuple[float, float]) -> tuple[float, float]:
+            lo, hi = v
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+                raise ValueError(f"must be [low, high] with 0 < low < high (Hz), got {list(v)}")
+            return v
 
     def __init__(self, params: StageParams, ctx: StageContext):
         super().__init__(params, ctx)
@@ -92,8 +128,13 @@ class SpikeDetector(Transform):
         #: kernel estimates noise correlations only when a pulse needs them
         self.gating = True
 
-    def _config(self, rate: float) -> DetectorConfig:
+    def _config(self, rate: float) -> DetectorConfig | TrainConfig:
         p = self.params
+        if p.method == "train":
+            return TrainConfig.from_ms(
+                rate, threshold=p.threshold, min_channel_snr=p.min_channel_snr, floor=p.floor,
+                hop_ms=p.hop_ms, lookahead_ms=max(p.lookahead_ms, 1e3 / rate), noise_window_ms=p.noise_window_ms,
+                noise_windows=p.noise_windows, max_pulses=p.max_pulses, band=p.band_hz, order=p.band_order)
         return DetectorConfig.from_ms(
             rate,
             threshold=p.threshold,
@@ -132,7 +173,7 @@ class SpikeDetector(Transform):
                     f"got data of shape {msg.data.shape}"
                 )
             self._rate = float(msg.rate)
-            self._kernel = _Kernel(self._config(self._rate), channels=4, gate=self.gating)
+            self._kernel = self._new_kernel(self._config(self._rate), 4)
         elif msg.rate != self._rate:
             raise InputError(
                 f"{self.ctx.node}: sample rate changed from {self._rate:g} to {msg.rate:g} Hz mid-stream"
@@ -160,13 +201,27 @@ class SpikeDetector(Transform):
         if not isinstance(state, DetectorHandover):
             return
         self._rate = state.rate
-        self._kernel = _Kernel(self._config(state.rate), channels=state.state.channels, gate=self.gating)
-        self._kernel.adopt(state.state)
+        kernel = self._new_kernel(self._config(state.rate), state.state.channels)
+        if isinstance(state.state, type(kernel.state)):
+            kernel.adopt(state.state)  # a new method starts afresh (its own noise warm-up)
+        self._kernel = kernel
+
+    def _new_kernel(self, config: DetectorConfig | TrainConfig, channels: int) -> _Kernel | TrainDetector:
+        if isinstance(config, TrainConfig):
+            return TrainDetector(config, channels=channels)
+        return _Kernel(config, channels=channels, gate=self.gating)
 
     @property
     def counters(self) -> dict[str, int]:
-        """Health counters: input values treated as 0, pulses rejected, spikes emitted."""
+        """Health counters: input values treated as 0, pulses rejected, spikes emitted
+        (train: also hops that hit max_pulses, ``overflow``)."""
+        out = {"non_finite": 0, "rejected": 0, "emitted": 0}
+        if self.params.method == "train":
+            out["overflow"] = 0
         if self._kernel is None:
-            return {"non_finite": 0, "rejected": 0, "emitted": 0}
+            return out
         st = self._kernel.state
-        return {"non_finite": st.non_finite, "rejected": st.rejected, "emitted": st.emitted}
+        out.update(non_finite=st.non_finite, rejected=st.rejected, emitted=st.emitted)
+        if isinstance(st, TrainState):
+            out["overflow"] = st.overflow
+        return out
