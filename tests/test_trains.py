@@ -219,3 +219,23 @@ def test_the_stage_runs_the_train_method_and_hands_over():
 def test_the_stage_refuses_a_bad_band():
     with pytest.raises(Exception, match="low < high"):
         SpikeStage.Params(method="train", band_hz=(600.0, 50.0))
+
+
+# ------------------------------------------------------------------ end to end
+def test_a_fast_stroke_is_located_and_tracked_through_the_train_method():
+    # detector -> ml locator (the film's own model: a calibrated pad) -> tracker, at 300 mm/s
+    # (150 pulses/s): the train method locates nearly every pulse, the peak detector almost none
+    from bioai2d.bench.pareto import _stroke_row
+    from bioai2d.locate.methods import TouchLocator
+    from bioai2d.locate.model import model_for_film
+    from bioai2d.sensor.film import film_for_profile
+    from bioai2d.sensor.profile import default_profile
+    from bioai2d.sensor.pulsetrain import render_strokes
+
+    film = film_for_profile(default_profile())
+    loc = TouchLocator(model_for_film(film), "ml")
+    sk = render_strokes(film, 300.0, strokes=4, seed=2, snr=300.0)
+    within, tracks, _, n = _stroke_row("train", sk, loc, 1000)
+    assert n == 100 and within >= 0.95 and tracks == 1.0
+    within_peaks, _, _, _ = _stroke_row("peaks", sk, loc, 1000)
+    assert within_peaks < 0.5

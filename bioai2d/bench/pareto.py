@@ -162,6 +162,137 @@ def section_detector(rec, weak, repeats: int, block_s: float = 0.1) -> str:
                  [r + [m] for r, m in zip(rows, marks)])
 
 
+def _train_events(method: str, x: np.ndarray, rate: float, block: int) -> tuple[list, float]:
+    """The touchpad detector's events (``method`` peaks or train) on ``x``, and the seconds it took."""
+    import time
+
+    from ..dsp.spikes import SpikeDetector
+    from ..dsp.trains import TrainConfig, TrainDetector
+
+    det = (TrainDetector(TrainConfig.from_ms(rate, floor=2e-5), 4) if method == "train"
+           else SpikeDetector(touchpad_detector(rate), 4))
+    t0 = time.perf_counter()
+    ev = []
+    for i in range(0, x.shape[0], block):
+        ev += det.step(i, x[i: i + block])
+    ev += det.flush()
+    return ev, time.perf_counter() - t0
+
+
+def _train_row(method: str, train, block: int) -> list[float]:
+    from ..sensor.pulsetrain import score_events
+
+    ev, dt = _train_events(method, train.samples, train.rate, block)
+    idx = np.array([e.index for e in ev])
+    fit = np.array([sum(e.fit) for e in ev])
+    split = np.array([np.asarray(e.fit) / sum(e.fit) for e in ev]).reshape(-1, 4)
+    s = score_events(train, idx, fit, split)
+    n = int(np.sum(train.t >= train.start))
+    return [s["recall"], s["precision"], s["amp_rms"], s["split_rms"], 1e6 * dt / max(1, train.t.size), n]
+
+
+def section_trains(seconds: float = 2.0, block_s: float = 0.1, seed: int = 0) -> str:
+    """Dense trains of a pad other than the simulator's (bioai2d.sensor.pulsetrain):
+    recall, precision, amplitude and split error against the pulse rate and the
+    overlap of two fingers, and the cost per pulse, for both detector methods."""
+    from ..sensor.pulsetrain import render_train
+
+    block = int(block_s * 10000)
+    rows = []
+    shapes = (("dog", 1.0, True), ("dog", 3.0, False), ("gauss", 0.3, False), ("gauss", 3.0, True))
+    for fam, width, alt in shapes:
+        for rate in (10, 30, 60, 100, 150, 200):
+            tr = render_train(rate, width, fam, alternate=alt, seconds=seconds, seed=seed, warm_s=1.0)
+            for method in ("peaks", "train"):
+                rows.append([f"{fam} {width:g} ms {'alt' if alt else 'mono'}", rate, method]
+                            + _train_row(method, tr, block))
+    tr = render_train(150, 1.0, "dog", alternate=True, seconds=seconds, seed=seed)
+    rows.append(["dog 1 ms alt, cold", 150, "train"] + _train_row("train", tr, block))
+    rate_table = table(
+        f"detector on dense trains: {seconds:g} s after 1 s of sparse pulses of the same shape (the pad touched "
+        "before), SNR 100 (band-passed peak on the sum / noise sigma), width = FWHM, match within 1.5 ms; "
+        "amp = RMS of the fitted sum over the truth (one gain), split = RMS of the fitted channel shares; "
+        "us/pulse = the detector's time over the whole stream per pulse; 'cold' = no sparse pulses first",
+        ["pulses", "per s", "method", "recall", "precision", "amp rms", "split rms", "us/pulse", "n"], rows)
+    rows = []
+    for ov in (0.0, 0.3, 0.5, 1.0, 2.0, 3.0, 5.0):
+        tr = render_train(20, 1.0, "dog", alternate=False, seconds=seconds + 1.0, seed=seed, overlap_ms=ov,
+                          warm_s=1.0)
+        for method in ("peaks", "train"):
+            rows.append([ov, method] + _train_row(method, tr, block))
+    overlap_table = table(
+        "detector on two fingers out of step: DoG 1 ms, 20 pulse pairs/s, the second finger's pulse overlap ms "
+        "after the first's with its own split and amplitude (at 0 ms no detector can part them: one shape on "
+        "the sum of two splits)",
+        ["overlap ms", "method", "recall", "precision", "amp rms", "split rms", "us/pulse", "n"], rows)
+    return rate_table + "\n\n" + overlap_table
+
+
+def _stroke_row(method: str, sk, loc, block: int) -> list[float]:
+    """Detector ``method`` -> ml locator -> tracker on rendered strokes: the share of
+    the true pulses located within 3 mm (a pulse not detected counts as missed),
+    the share of strokes with exactly as many tracks as fingers, us per pulse."""
+    from ..locate.tracker import Tracker, TrackerConfig
+
+    ev, dt = _train_events(method, sk.samples, sk.rate, block)
+    idx = np.array([e.index for e in ev], dtype=float)
+    truth = sk.t * sk.rate
+    if idx.size == 0:
+        return [0.0, 0.0, math.nan, sk.t.size]
+    lag = float(np.median([idx[np.abs(idx - x).argmin()] - x for x in truth]))
+    est = [loc.locate_one(e.fit, e.fit_noise, e.amplitudes, e.misfit) for e in ev]
+    tol = 1.5e-3 * sk.rate
+    used = np.zeros(idx.size, bool)
+    within = 0
+    for x0, xt, yt in zip(truth + lag, sk.x, sk.y):
+        cand = [j for j in np.flatnonzero(np.abs(idx - x0) <= tol) if not used[j] and est[j].ok]
+        if cand:
+            j = min(cand, key=lambda j: math.hypot(est[j].x - xt, est[j].y - yt))
+            used[j] = True
+            within += math.hypot(est[j].x - xt, est[j].y - yt) <= 3.0
+    fingers = int(sk.finger.max()) + 1
+    right = 0
+    strokes = np.unique(sk.stroke)
+    for k in strokes:
+        t0, t1 = sk.t[sk.stroke == k].min() * sk.rate + lag - tol, sk.t[sk.stroke == k].max() * sk.rate + lag + tol
+        tr = Tracker(TrackerConfig())
+        ids = set()
+        for e, r, i in zip(ev, est, idx):
+            if t0 <= i <= t1 and r.ok:
+                ups, _ = tr.update(int(i), sk.rate, r.x, r.y, r.cov)
+                ids |= {u.id for u in ups if u.n >= TrackerConfig().min_hits}
+        right += len(ids) == fingers
+    return [within / truth.size, right / strokes.size, 1e6 * dt / truth.size, truth.size]
+
+
+def section_strokes(block_s: float = 0.1, seed: int = 0, snr: float = 300.0) -> str:
+    """One and two fingers stroking a calibrated pad (the locator's model is the
+    film's own), their pulses rendered as in :func:`section_trains`: how many are
+    located within 3 mm, and the strokes that come out as one track per finger."""
+    from ..locate.methods import TouchLocator
+    from ..locate.model import model_for_film
+    from ..sensor.film import film_for_profile
+    from ..sensor.profile import default_profile
+    from ..sensor.pulsetrain import render_strokes
+
+    film = film_for_profile(default_profile())
+    loc = TouchLocator(model_for_film(film), "ml")
+    block = int(block_s * 10000)
+    rows = []
+    for fingers, spacing, speeds in ((1, 0.0, (30, 100, 200, 300)), (2, 15.0, (30, 60, 90)), (2, 30.0, (30, 60, 90))):
+        for v in speeds:
+            sk = render_strokes(film, float(v), fingers, spacing, strokes=10, seed=seed, snr=snr)
+            for method in ("peaks", "train"):
+                rows.append([fingers, spacing, v, method] + _stroke_row(method, sk, loc, block))
+    return table(
+        "strokes on a calibrated pad: 10 straight 50 mm strokes per row, one hair per 2 mm per finger "
+        f"(DoG 1 ms, alternating polarity, SNR {snr:g}, about the default pad's; two fingers side by side, "
+        "their hairs out of step); "
+        "within 3 mm = share of the true pulses located within 3 mm (ml); tracks = share of strokes with "
+        "exactly one track per finger (tracks of 3+ touches)",
+        ["fingers", "spacing mm", "mm/s", "method", "within 3 mm", "tracks right", "us/pulse", "pulses"], rows)
+
+
 def section_locator(snr: float = 300.0, grid: int = 8, trials: int = 50, seed: int = 0) -> str:
     from ..locate.bench import bench_locate
 
@@ -234,7 +365,8 @@ def bench_pareto(sections: str = "filter,detector,locator,cwt,classifier", durat
         if s == "filter":
             out[s] = section_filter(rec, weak, repeats)
         elif s == "detector":
-            out[s] = section_detector(rec, weak, repeats)
+            out[s] = "\n\n".join([section_detector(rec, weak, repeats), section_trains(seed=seed),
+                                    section_strokes(seed=seed)])
         elif s == "locator":
             out[s] = section_locator(seed=seed)
         elif s == "cwt":

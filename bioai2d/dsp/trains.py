@@ -125,6 +125,7 @@ VOTES_MIN = 6
 VOTE_SHARE = 0.6
 WIDTH_MARGIN = 2
 SLOW_STEPS = 4
+FAMILY_PENALTY = 2.0
 
 
 # ---------------------------------------------------------------- templates
@@ -622,7 +623,8 @@ class TrainDetector:
         else:
             # the pad's shape is not known yet: each family on its own, and
             # the one whose pulses explain the four channels best for their
-            # number (a pulse must pay for itself: threshold^2 per channel)
+            # number (a pulse must pay for itself: FAMILY_PENALTY threshold^2
+            # per channel; a DoG is nearly two Gaussians of opposite sign)
             # Scored over the hop and its pulses' fit only: the lookahead's
             # end holds pulses cut short, left for the next hop.
             best, pulses = math.inf, []
@@ -632,7 +634,7 @@ class TrainDetector:
                 use = np.zeros(bank.size, bool)
                 use[f * nw: (f + 1) * nw] = True
                 cand = self._decompose(R, lo, c0 - r0, gate, noise, use, use)
-                cost = C * cfg.threshold ** 2 * sum(hs <= p.t < he for p in cand)
+                cost = FAMILY_PENALTY * C * cfg.threshold ** 2 * sum(p.t < he + cfg.fit_post for p in cand)
                 for k in range(C):
                     r = (R[:, k] - self._model_sum(R.shape[0], lo, cand, k))[rows]
                     cost += float(r @ r) / max(noise.sigma_ch[k], _TINY) ** 2

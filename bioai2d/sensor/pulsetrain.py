@@ -68,8 +68,6 @@ def render_train(rate_hz: float, width_ms: float, family: str = "dog", alternate
                  fs: float = 10000.0, band: tuple[float, float] | None = (50.0, 600.0), order: int = 4,
                  lead_s: float = 0.3, jitter: float = 0.15, amp_sd: float = 0.3, warm_s: float = 0.0) -> PulseTrain:
     """A train of ``rate_hz`` pulses a second (see the module docstring)."""
-    from ..dsp.bandpass import BandpassFilter
-
     if family not in FWHM_PER_SIGMA:
         unit_pulse(family, np.zeros(1))  # raises the one message
     if not (rate_hz > 0 and width_ms > 0 and snr > 0 and seconds > lead_s + 0.2):
@@ -98,6 +96,16 @@ def render_train(rate_hz: float, width_ms: float, family: str = "dog", alternate
         contact = np.r_[contact, np.ones(t2.size, dtype=np.int64)]
         order_ = np.argsort(t, kind="stable")
         t, amp, split, contact = t[order_], amp[order_], split[order_], contact[order_]
+    samples = _render(fs, n, t, amp, split, family, width_ms, snr, band, order, rng)
+    return PulseTrain(fs, samples, t, amp, split, contact, start if warm_s > 0 else 0.0)
+
+
+def _render(fs: float, n: int, t: np.ndarray, amp: np.ndarray, split: np.ndarray, family: str, width_ms: float,
+            snr: float, band, order: int, rng: np.random.Generator) -> np.ndarray:
+    """The pulses (centres ``t`` s, signed ``amp``, electrode ``split``) plus white
+    noise, band-passed, the noise scaled to ``snr`` (module docstring), in V."""
+    from ..dsp.bandpass import BandpassFilter
+
     sigma = width_ms / FWHM_PER_SIGMA[family] * 1e-3 * fs
     half = int(10 * sigma) + 10
     clean = np.zeros((n, 4))
@@ -114,9 +122,65 @@ def render_train(rate_hz: float, width_ms: float, family: str = "dog", alternate
         clean = BandpassFilter(fs, band[0], band[1], order).process(clean)
         noise = BandpassFilter(fs, band[0], band[1], order).process(noise)
     s = clean.sum(axis=1)
-    pk = [np.abs(s[max(0, int(ti * fs) - 40): int(ti * fs) + 80]).max() / abs(a) for ti, a in zip(t, amp)]
+    pk = [np.abs(s[max(0, int(ti * fs) - 40): int(ti * fs) + 80]).max() / max(abs(a), 1e-12) for ti, a in zip(t, amp)]
     noise *= float(np.median(pk)) / snr / float(noise.sum(axis=1).std())
-    return PulseTrain(fs, SCALE * (clean + noise), t, amp, split, contact, start if warm_s > 0 else 0.0)
+    return SCALE * (clean + noise)
+
+
+@dataclass(frozen=True)
+class Strokes:
+    """Fingers stroking across a pad: ``samples`` and, per pulse, its centre ``t``
+    (s), ``finger``, true position ``x``, ``y`` (mm), ``stroke`` (which stroke)."""
+
+    rate: float
+    samples: np.ndarray
+    t: np.ndarray
+    finger: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    stroke: np.ndarray
+
+
+def render_strokes(film, speed: float, fingers: int = 1, spacing: float = 20.0, strokes: int = 8,
+                   pitch: float = 2.0, width_ms: float = 1.0, family: str = "dog", snr: float = 100.0,
+                   seed: int = 0, fs: float = 10000.0, band: tuple[float, float] | None = (50.0, 600.0),
+                   order: int = 4, gap_s: float = 0.3) -> Strokes:
+    """``strokes`` straight strokes at ``speed`` mm/s across ``film``'s pad, one or two
+    fingers ``spacing`` mm apart (side by side, across the motion), each finger's
+    hairs firing once per ``pitch`` mm at their own jittered times (so two fingers'
+    pulses fall out of step), alternating polarity from hair to hair; the channel
+    split of each pulse is the film's at the finger's position."""
+    rng = np.random.default_rng(seed)
+    W, H = film.width, film.height
+    ts, fs_, xs, ys, ks, sg = [], [], [], [], [], []  # sg: the polarity alternates from hair to hair
+    t0 = 0.3
+    for k in range(strokes):
+        ang = rng.uniform(0, 2 * np.pi)
+        d = np.array([np.cos(ang), np.sin(ang)])
+        nrm = np.array([-d[1], d[0]])
+        length = 50.0
+        c = np.array([W / 2, H / 2]) + rng.uniform(-10, 10, 2)
+        dur = length / speed
+        for f in range(fingers):
+            off = (f - (fingers - 1) / 2) * spacing * nrm
+            p0 = c - d * length / 2 + off
+            n = int(length / pitch)
+            phase = rng.uniform(0, 1)
+            for j in range(n):
+                u = (j + phase) / n
+                t = t0 + u * dur + rng.uniform(-0.15, 0.15) * pitch / speed
+                x, y = p0 + d * length * u
+                ts.append(t), fs_.append(f), xs.append(x), ys.append(y), ks.append(k), sg.append(1.0 - 2.0 * (j % 2))
+        t0 += dur + gap_s
+    t = np.asarray(ts)
+    order_ = np.argsort(t, kind="stable")
+    t, fin, x, y, st, sign = (np.asarray(a)[order_] for a in (ts, fs_, xs, ys, ks, sg))
+    x, y = np.clip(x, 1.0, W - 1.0), np.clip(y, 1.0, H - 1.0)
+    split = film.split(x, y)
+    amp = np.exp(rng.normal(0.0, 0.3, t.size)) * sign
+    n = int(round((t0 + 0.2) * fs))
+    samples = _render(fs, n, t, amp, split, family, width_ms, snr, band, order, rng)
+    return Strokes(fs, samples, t, fin, x, y, st)
 
 
 def score_events(train: PulseTrain, index: np.ndarray, fit_sum: np.ndarray, fit_split: np.ndarray,
