@@ -152,7 +152,9 @@ class Bank:
     reach: int  # the farthest lobe from a peak (samples)
     peak: np.ndarray  # (M,): where each template's largest sample (+-1) is, from its anchor
     widths: int  # widths per family (the templates are family-major)
-    aligned: np.ndarray  # (M, 2 reach + 5) bool: anchors a residual maximum may belong to (see make_bank)
+    pair_m: np.ndarray  # (K,) with pair_d: (template, anchor offset) pairs a residual maximum may belong to
+    pair_d: np.ndarray
+    pair_h: np.ndarray  # (K, pre + fit): the pairs' templates (their fit part)
 
     @property
     def size(self) -> int:
@@ -234,16 +236,17 @@ def make_bank(rate: float, band: tuple[float, float] | None, order: int, widths_
         lobes.append(np.asarray(sorted(set(offs.tolist()), key=abs), dtype=np.int64))
     h2cum = np.concatenate([np.zeros((h.shape[0], 1)), np.cumsum(fitp * fitp, axis=1)], axis=1)
     reach = max(int(np.abs(o).max()) for o in lobes)
-    # aligned[m, d + reach + 2]: template m may sit with its anchor d samples
-    # before a residual maximum (one of its lobes there, +-2 samples)
-    aligned = np.zeros((h.shape[0], 2 * reach + 5), bool)
-    for m, offs in enumerate(lobes):
-        for o in offs.tolist():
-            aligned[m, o + reach: o + reach + 5] = True
+    # (pair_m, pair_d): template m may sit with its anchor d samples before a
+    # residual maximum (one of its lobes there, +-2 samples)
+    pairs = sorted({(m, o + e) for m, offs in enumerate(lobes) for o in offs.tolist() for e in range(-2, 3)})
+    pair_m = np.array([m for m, _ in pairs], dtype=np.int64)
+    pair_d = np.array([d for _, d in pairs], dtype=np.int64)
+    pair_h = np.ascontiguousarray(fitp[pair_m])
     peak = np.asarray(peaks, dtype=np.int64)
-    for arr in (h, dt, dw, h2cum, peak, aligned):
+    for arr in (h, dt, dw, h2cum, peak, pair_m, pair_d, pair_h):
         arr.setflags(write=False)
-    return Bank(pre, post, fit, h, dt, dw, tuple(lobes), tuple(names), h2cum, reach, peak, len(widths_ms), aligned)
+    return Bank(pre, post, fit, h, dt, dw, tuple(lobes), tuple(names), h2cum, reach, peak, len(widths_ms),
+                pair_m, pair_d, pair_h)
 
 
 # ------------------------------------------------------------------- config
@@ -621,8 +624,11 @@ class TrainDetector:
         if self._pulses is not None:
             pulses = self._decompose(R, lo, c0 - r0, gate, noise, self._pulses, self._allowed)
         else:
-            # the pad's shape is not known yet: each family on its own, and
-            # the one whose pulses explain the four channels best for their
+            pulses = self._decompose(R, lo, c0 - r0, gate, noise, None, None)
+        if self._pulses is None and len(pulses) > 1:
+            # the pad's shape is not known yet and the whole bank found
+            # more than one pulse (one alone is what it is): each family on
+            # its own, and the one whose pulses explain the four channels best for their
             # number (a pulse must pay for itself: FAMILY_PENALTY threshold^2
             # per channel; a DoG is nearly two Gaussians of opposite sign)
             # Scored over the hop and its pulses' fit only: the lookahead's
@@ -733,46 +739,51 @@ class TrainDetector:
 
     def _match(self, r: np.ndarray, p: int, hf: np.ndarray, use: np.ndarray | None,
                taken=()) -> tuple[int, int, float]:
-        """The template and peak row that explain most of ``r`` near its maximum at ``p``.
+        """The template and anchor row that explain most of ``r`` near its maximum at ``p``.
 
-        Every allowed template at every peak row within its lobes' reach of
-        ``p`` is scored by the energy it removes, dot^2 / |h|^2, counting only
-        the part of the template inside the window (a pulse at the window's
-        edge): one matrix product over a sliding view."""
+        Only templates with a lobe on the maximum (a wide template placed
+        anywhere near would explain parts of two pulses at once), at the
+        anchors that put one of their lobes there (+-2 samples), are scored,
+        by the energy they remove, dot^2 / |h|^2, counting only the part of
+        the template inside the window (a pulse at the window's edge)."""
         bank = self.bank
         n = r.size
-        M, Lf = hf.shape
+        Lf = hf.shape[1]
+        pm, pd, ph = bank.pair_m, bank.pair_d, bank.pair_h  # every (template, anchor offset) with a lobe at the maximum
+        keep = None if use is None else use[pm]
+        if taken:  # no second pulse on a pulse's own anchor (a degenerate fit)
+            t_all = p - pd
+            keep = np.ones(pm.size, bool) if keep is None else keep
+            for tq in taken:
+                keep &= np.abs(t_all - tq) > MIN_SEP
+        if keep is not None:
+            pm, pd, ph = pm[keep], pd[keep], ph[keep]
+        if pm.size == 0:
+            return -1, 0, 0.0
         reach = bank.reach + 2
-        T = np.arange(p - reach, p + reach + 1)  # candidate peak rows
-        s0 = int(T[0]) - bank.pre  # first candidate's first row
-        pad_lo, pad_hi = max(0, -s0), max(0, s0 + T.size - 1 + Lf - n)
-        seg = r[max(0, s0): min(n, s0 + T.size - 1 + Lf)]
+        s0 = p - reach - bank.pre  # the first row of the farthest-back anchor's window
+        span = 2 * reach + Lf
+        pad_lo, pad_hi = max(0, -s0), max(0, s0 + span - n)
+        seg = r[max(0, s0): min(n, s0 + span)]
         if pad_lo or pad_hi:
             seg = np.concatenate([np.zeros(pad_lo), seg, np.zeros(pad_hi)])
-        V = np.lib.stride_tricks.sliding_window_view(seg, Lf)  # (T, Lf)
-        dots = hf @ V.T  # (M, T)
-        starts = T - bank.pre
+        V = np.lib.stride_tricks.sliding_window_view(seg, Lf)  # row j: anchor p - reach + j
+        jj = reach - pd
+        dots = np.einsum("kl,kl->k", ph, V[jj])
+        starts = p - pd - bank.pre
         a = np.clip(-starts, 0, Lf)
         b = np.clip(n - starts, 0, Lf)
-        cs = bank.h2cum  # (M, Lf + 1)
-        norms = cs[:, b] - cs[:, a]
+        cs = bank.h2cum
+        norms = cs[pm, b] - cs[pm, a]
         # a template mostly outside the window fits anything there: such a
         # pulse is left for the next hop, which sees all of it
-        score = np.where(norms > EDGE_IN * cs[:, -1:], dots * dots / np.maximum(norms, _TINY), -1.0)
-        # only templates with a lobe on the maximum: a wide template placed
-        # anywhere near would explain parts of two pulses at once
-        score[~bank.aligned[:, ::-1]] = -1.0
-        if use is not None:
-            score[~use, :] = -1.0
-        for tq in taken:  # no second pulse on a pulse's own anchor (a degenerate fit)
-            j0, j1 = max(0, tq - MIN_SEP - int(T[0])), max(0, tq + MIN_SEP + 1 - int(T[0]))
-            score[:, j0:j1] = -1.0
+        score = np.where(norms > EDGE_IN * cs[pm, -1], dots * dots / np.maximum(norms, _TINY), -1.0)
         k = int(score.argmax())
-        m, j = divmod(k, T.size)
-        if not score[m, j] > 0:
+        if not score[k] > 0:
             return -1, 0, 0.0
-        self._explained = float(score[m, j] / max(float(V[j] @ V[j]), _TINY))  # for a vote
-        return int(m), int(T[j]), float(dots[m, j] / norms[m, j])
+        w = V[jj[k]]
+        self._explained = float(score[k] / max(float(w @ w), _TINY))  # for a vote
+        return int(pm[k]), int(p - pd[k]), float(dots[k] / norms[k])
 
     def _design(self, n: int, lo: int, pulses: list[_Pulse], fit_only: bool) -> np.ndarray:
         bank = self.bank
