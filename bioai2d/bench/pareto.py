@@ -232,6 +232,7 @@ def _stroke_row(method: str, sk, loc, block: int) -> list[float]:
     """Detector ``method`` -> ml locator -> tracker on rendered strokes: the share of
     the true pulses located within 3 mm (a pulse not detected counts as missed),
     the share of strokes with exactly as many tracks as fingers, us per pulse."""
+    from ..locate.methods import OVERLAP, POOR_FIT
     from ..locate.tracker import Tracker, TrackerConfig
 
     ev, dt = _train_events(method, sk.samples, sk.rate, block)
@@ -258,7 +259,8 @@ def _stroke_row(method: str, sk, loc, block: int) -> list[float]:
         tr = Tracker(TrackerConfig())
         ids = set()
         for e, r, i in zip(ev, est, idx):
-            if t0 <= i <= t1 and r.ok:
+            # as the tracker stage: touches flagged poor_fit or overlap are not tracked
+            if t0 <= i <= t1 and r.ok and not r.flags & (POOR_FIT | OVERLAP):
                 ups, _ = tr.update(int(i), sk.rate, r.x, r.y, r.cov)
                 ids |= {u.id for u in ups if u.n >= TrackerConfig().min_hits}
         right += len(ids) == fingers
