@@ -435,6 +435,7 @@ class TrainDetector:
         # templates the pursuit may use, and those that are pulses (None: all)
         self._allowed, self._pulses = self._shape_set()
         self._explained = 0.0  # the last match's share of the energy around it
+        self._last_fit: tuple = ([], None, None)  # (pulse ids, design, coefficients) of the last joint fit
 
     def _fix_history(self) -> None:
         st = self.state
@@ -614,9 +615,13 @@ class TrainDetector:
         c0, c1 = hs - b0, hi - b0
         if c1 <= c0:
             return
-        seg = st.buf[c0:c1, C] - st.model[c0:c1, C]
+        # A pulse this hop can commit (its anchor in [hs, he)) is found from a
+        # residual maximum within its lobes' reach of its anchor: with none
+        # there, nothing can be committed (what the lookahead holds is the
+        # next hop's), so the hop is skipped, exactly.
+        seg = st.buf[c0: min(c1, he - b0 + bank.reach + 3), C] - st.model[c0: min(c1, he - b0 + bank.reach + 3), C]
         gate = max(cfg.gate * noise.sigma_sum, cfg.floor)
-        if not np.abs(seg).max() > gate:
+        if not (seg.size and np.abs(seg).max() > gate):
             return  # (the usual quiet hop: one max)
         r0 = max(0, c0 - bank.pre)
         R = st.buf[r0:c1] - st.model[r0:c1]  # residual over the window, (n, C + 1)
@@ -657,6 +662,10 @@ class TrainDetector:
         pulses = self._fitted(R, lo, self._pursue(R, lo, cstart, gate, [], pulses_use), noise)
         if not pulses:
             return []
+        A, coef = self._fit_of(R, lo, pulses)
+        C = self.state.channels
+        if not np.abs(R[cstart:, C] - A[cstart:] @ coef[:, C]).max() > gate:
+            return pulses  # the fit leaves nothing a pursuit would start from
         more = self._pursue(R, lo, cstart, gate, pulses, all_use)
         if len(more) > len(pulses):
             pulses = self._fitted(R, lo, more, noise)
@@ -796,6 +805,14 @@ class TrainDetector:
                 A[u0:u1, 3 * j: 3 * j + 3] = r.T
         return A
 
+    def _fit_of(self, R: np.ndarray, lo: int, pulses: list[_Pulse]) -> tuple[np.ndarray, np.ndarray]:
+        """(design, coefficients) of ``pulses``' joint fit: the last fit's if it was theirs."""
+        key, A, coef = self._last_fit
+        if key == [id(p) for p in pulses]:
+            return A, coef
+        A = self._design(R.shape[0], lo, pulses, fit_only=False)
+        return A, np.vstack([p.coef for p in pulses])
+
     def _fit(self, R: np.ndarray, lo: int, pulses: list[_Pulse], noise: TrainNoise) -> tuple[np.ndarray, np.ndarray]:
         """Joint least squares of all pulses on every column; who passes the threshold."""
         cfg = self.config
@@ -818,6 +835,7 @@ class TrainDetector:
         except np.linalg.LinAlgError:
             Ginv = np.linalg.pinv(G)
         coef = Ginv @ (Ar.T @ Rr)  # (3J, C + 1)
+        self._last_fit = ([id(p) for p in pulses], A, coef)
         gains = noise.gains(self.bank)
         keep = np.ones(len(pulses), bool)
         for j, p in enumerate(pulses):
@@ -847,9 +865,7 @@ class TrainDetector:
                 out: list[SpikeEvent]) -> None:
         st, bank = self.state, self.bank
         C = st.channels
-        n = R.shape[0]
-        full = self._design(n, lo, pulses, fit_only=False)
-        coef = np.vstack([p.coef for p in pulses])
+        full, coef = self._fit_of(R, lo, pulses)
         resid = R - full @ coef
         gains = noise.gains(bank)
         for j, p in sorted(enumerate(pulses), key=lambda jp: jp[1].t):
