@@ -42,6 +42,9 @@ class Tracker(Transform):
         gap_ms: float = Field(300.0, gt=0, le=60000, allow_inf_nan=False,
                               description="a track ends after this quiet gap (ms)")
         min_hits: int = Field(3, ge=1, le=100, description="touches before a track is confirmed and published")
+        start_jump: float = Field(8.0, gt=0, allow_inf_nan=False,
+                                  description="a one-touch track's second touch at most this far (mm): "
+                                  "one finger's next pulse is the next hair's")
         max_tracks: int = Field(16, ge=1, le=256, description="tracks held at once (tentative ones included)")
         swipe_distance: float = Field(30.0, gt=0, allow_inf_nan=False, description="travel that makes a swipe (mm)")
         swipe_ratio: float = Field(2.0, ge=1, allow_inf_nan=False, description="along / across travel for a swipe")
@@ -59,7 +62,7 @@ class Tracker(Transform):
         p = self.params
         self._cfg = TrackerConfig(gate=p.gate, accel=p.accel, gap=p.gap_ms * 1e-3, min_hits=p.min_hits,
                                   max_tracks=p.max_tracks, swipe_distance=p.swipe_distance,
-                                  swipe_ratio=p.swipe_ratio, swipe_speed=p.swipe_speed)
+                                  swipe_ratio=p.swipe_ratio, swipe_speed=p.swipe_speed, start_jump=p.start_jump)
         self.kernel = _Kernel(self._cfg, RateSpeed.from_profile(ctx.profile),
                               locator=self._stack_locator(p.calibration) if p.stack else None)
         self._rate: float | None = None

@@ -284,6 +284,8 @@ class _MatrixTracker(Tracker):
         xc, Pc = F @ np.array(t.cv[0]), F @ self._full(t.cv[1]) @ F.T + Q
         S = Pc[:2, :2] + np.array([[R[0], R[1]], [R[1], R[2]]])
         nu = np.array([x, y]) - xc[:2]
+        if t.n == 1 and float(nu @ nu) > self.config.start_jump ** 2:
+            return None
         d2 = float(nu @ np.linalg.solve(S, nu))
         return d2 + math.log(np.linalg.det(S)) if d2 < self.config.gate else None
 

@@ -177,6 +177,7 @@ class TrackerConfig:
     accel: float = 500.0  # mm/s^2 rms white acceleration (bench locate: 300-1000 smooth strokes best)
     smooth_accel: float = 20.0  # mm/s^2: the IMM's smooth-stroke model (0: no such model)
     speed0: float = 200.0  # mm/s prior sigma of a new track's velocity
+    start_jump: float = 8.0  # mm: a one-touch track's second touch at most this far (hairs ~2 mm apart)
     gap: float = 0.3  # s without a touch ends a track
     min_hits: int = 3
     max_tracks: int = 16
@@ -403,6 +404,11 @@ class Tracker:
         if not det > 0:
             return None
         n0, n1 = x - (a0 + dt * a2), y - (a1 + dt * a3)
+        if t.n == 1 and n0 * n0 + n1 * n1 > self.config.start_jump ** 2:
+            # a one-touch track has no velocity yet, and its prior (speed0)
+            # would let it take a touch of another finger 15 mm away; but one
+            # finger's next pulse is the next hair's, a pitch or two away
+            return None
         d2 = (s11 * n0 * n0 - 2.0 * s01 * n0 * n1 + s00 * n1 * n1) / det
         if not d2 < self.config.gate:
             return None
