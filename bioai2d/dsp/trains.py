@@ -77,7 +77,7 @@ import copy
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -155,6 +155,9 @@ class Bank:
     pair_m: np.ndarray  # (K,) with pair_d: (template, anchor offset) pairs a residual maximum may belong to
     pair_d: np.ndarray
     pair_h: np.ndarray  # (K, pre + fit): the pairs' templates (their fit part)
+    hth: np.ndarray  # (M,): |h|^2 over the fit part
+    hdd: np.ndarray  # (M, 3, pre + post): h, dt and dw stacked (a pulse's three columns)
+    acf: np.ndarray  # (M, pre + fit): each fit part's autocorrelation (its noise under correlated noise)
 
     @property
     def size(self) -> int:
@@ -243,10 +246,15 @@ def make_bank(rate: float, band: tuple[float, float] | None, order: int, widths_
     pair_d = np.array([d for _, d in pairs], dtype=np.int64)
     pair_h = np.ascontiguousarray(fitp[pair_m])
     peak = np.asarray(peaks, dtype=np.int64)
-    for arr in (h, dt, dw, h2cum, peak, pair_m, pair_d, pair_h):
+    L = pre + fit
+    hth = np.einsum("ml,ml->m", fitp, fitp)
+    F = np.fft.rfft(fitp, 2 * L, axis=1)
+    acf = np.fft.irfft(F * np.conj(F), 2 * L, axis=1)[:, :L]
+    hdd = np.ascontiguousarray(np.stack([h, dt, dw], axis=1))
+    for arr in (h, dt, dw, h2cum, peak, pair_m, pair_d, pair_h, hth, acf, hdd):
         arr.setflags(write=False)
     return Bank(pre, post, fit, h, dt, dw, tuple(lobes), tuple(names), h2cum, reach, peak, len(widths_ms),
-                pair_m, pair_d, pair_h)
+                pair_m, pair_d, pair_h, hth, hdd, acf)
 
 
 # ------------------------------------------------------------------- config
@@ -299,12 +307,12 @@ class TrainConfig:
             if not (0 < lo < hi < self.rate / 2):
                 bad("band", "must be 0 < low < high < rate / 2 (Hz)")
 
-    @property
+    @cached_property
     def pre(self) -> int:
         """Template samples before the peak: the rise of the widest pulse."""
         return int(math.ceil(3.0 * max(self.widths_ms) * 1e-3 * self.rate)) + 4
 
-    @property
+    @cached_property
     def post(self) -> int:
         """Template samples after the peak: the band-pass's ringing (50 ms at most)."""
         return max(self.fit_post, int(0.05 * self.rate))
@@ -345,43 +353,56 @@ class TrainNoise:
     def gains(self, bank: Bank) -> np.ndarray:
         """Per template: sigma(amplitude) / sigma(sample) = sqrt(h'Th) / h'h on its fit part."""
         if self._gain is None:
-            L = bank.pre + bank.fit
-            h = bank.h[:, :L]
             rho = self._rho_fn()
-            hth = np.einsum("ml,ml->m", h, h)
+            hth = bank.hth
             if rho is None:
                 q = hth
             else:
-                rho = rho[:L]
+                rho = rho[: bank.pre + bank.fit]
                 # h'Th = sum_l rho_l sum_t h_t h_t+l (both signs of l)
-                F = np.fft.rfft(h, 2 * L, axis=1)
-                ac = np.fft.irfft(F * np.conj(F), 2 * L, axis=1)[:, :L]
                 w = np.full(rho.size, 2.0)
                 w[0] = 1.0
-                q = np.maximum(ac[:, : rho.size] @ (w * rho), 1e-3 * hth)
+                q = np.maximum(bank.acf[:, : rho.size] @ (w * rho), 1e-3 * hth)
             self._gain = np.sqrt(q) / hth
         return self._gain
 
 
-def _window_estimate(res: np.ndarray, quiet: np.ndarray, lags: int) -> tuple[float, tuple[float, ...], np.ndarray]:
-    """(sigma of the sum, channel sigmas, the sum's normalised autocorrelation)
-    of a window's residual, on its ``quiet`` samples only (boolean mask)."""
+class _WindowNoise:
+    """One noise window's estimate: sigmas at once, the sum's normalised
+    autocorrelation on first use (an idle stream never needs it)."""
+
+    def __init__(self, sigma_sum: float, sigma_ch: tuple[float, ...], s: np.ndarray, w: np.ndarray, lags: int):
+        self.sigma_sum, self.sigma_ch = sigma_sum, sigma_ch
+        self._sw = (s, w, lags)
+        self._rho: np.ndarray | None = None
+
+    @property
+    def rho(self) -> np.ndarray:
+        if self._rho is None:
+            s, w, lags = self._sw
+            # autocorrelation over the pairs of quiet samples only (masked samples 0)
+            nf = 1 << int(math.ceil(math.log2(s.size + lags)))
+            F, Fw = np.fft.rfft(s, nf), np.fft.rfft(w, nf)
+            ac = np.fft.irfft(F * np.conj(F), nf)[:lags]
+            pairs = np.fft.irfft(Fw * np.conj(Fw), nf)[:lags]
+            ac = np.where(pairs > 0.5, ac / np.maximum(pairs, 1.0), 0.0)
+            self._rho = ac / ac[0] if ac[0] > 0 else np.r_[1.0, np.zeros(lags - 1)]
+            self._sw = None
+        return self._rho
+
+
+def _window_estimate(res: np.ndarray, quiet: np.ndarray, lags: int) -> _WindowNoise:
+    """Sigma of the sum, channel sigmas and (lazily) the sum's normalised
+    autocorrelation of a window's residual, on its ``quiet`` samples only."""
     q = res[quiet]
     n, C1 = q.shape
     stride = max(1, n // MAD_SAMPLES)
     sub = np.ascontiguousarray(q[::stride].T)
     med = np.median(sub, axis=1, keepdims=True)
     sig = MAD_TO_SIGMA * np.median(np.abs(sub - med), axis=1)
-    # autocorrelation over the pairs of quiet samples only (masked samples 0)
     w = quiet.astype(float)
     s = (res[:, C1 - 1] - med[-1, 0]) * w
-    nf = 1 << int(math.ceil(math.log2(res.shape[0] + lags)))
-    F, Fw = np.fft.rfft(s, nf), np.fft.rfft(w, nf)
-    ac = np.fft.irfft(F * np.conj(F), nf)[:lags]
-    pairs = np.fft.irfft(Fw * np.conj(Fw), nf)[:lags]
-    ac = np.where(pairs > 0.5, ac / np.maximum(pairs, 1.0), 0.0)
-    rho = ac / ac[0] if ac[0] > 0 else np.r_[1.0, np.zeros(lags - 1)]
-    return float(sig[-1]), tuple(float(v) for v in sig[:-1]), rho
+    return _WindowNoise(float(sig[-1]), tuple(float(v) for v in sig[:-1]), s, w, lags)
 
 
 # -------------------------------------------------------------------- state
@@ -397,7 +418,7 @@ class TrainState:
     next_hop: int | None = None  # hop index to process next
     win_next: int | None = None  # noise window to finish next
     win_fill: dict = field(default_factory=dict)  # window -> real (non-gap) samples seen
-    history: deque = field(default_factory=deque)  # (sigma_sum, sigma_ch, rho)
+    history: deque = field(default_factory=deque)  # _WindowNoise of the last windows
     non_finite: int = 0
     rejected: int = 0
     emitted: int = 0
@@ -508,13 +529,13 @@ class TrainDetector:
             h = self.state.history
             if not h:
                 return None
-            sig = _median([e[0] for e in h])
-            ch = tuple(_median([e[1][k] for e in h]) for k in range(len(h[0][1])))
-            rhos = [e[2] for e in h]
+            sig = _median([e.sigma_sum for e in h])
+            ch = tuple(_median([e.sigma_ch[k] for e in h]) for k in range(len(h[0].sigma_ch)))
+            wins = list(h)
 
             def rho():
-                a = np.array(rhos)
-                return np.median(a, axis=0) if len(rhos) > 1 else a[0]
+                a = np.array([e.rho for e in wins])
+                return np.median(a, axis=0) if len(wins) > 1 else a[0]
 
             self._noise = TrainNoise(sig, ch, rho)
         return self._noise
@@ -694,8 +715,7 @@ class TrainDetector:
         for p in pulses:
             if p.coef is None:
                 continue
-            rows = np.stack([bank.h[p.m], bank.dt[p.m], bank.dw[p.m]])
-            u0, u1, r = self._place(n, p.t - lo, rows)
+            u0, u1, r = self._place(n, p.t - lo, bank.hdd[p.m])
             if u1 > u0:
                 out[u0:u1] += p.coef[:, col] @ r
         return out
@@ -799,7 +819,7 @@ class TrainDetector:
         A = np.zeros((n, 3 * len(pulses)))
         L = bank.pre + (bank.fit if fit_only else bank.post)
         for j, p in enumerate(pulses):
-            rows = np.stack([bank.h[p.m, :L], bank.dt[p.m, :L], bank.dw[p.m, :L]])
+            rows = bank.hdd[p.m, :, :L]
             u0, u1, r = self._place(n, p.t - lo, rows)
             if u1 > u0:
                 A[u0:u1, 3 * j: 3 * j + 3] = r.T
@@ -874,7 +894,7 @@ class TrainDetector:
             if self._pulses is None or self._pulses[p.m]:
                 self._vote(p, full[:, 3 * j: 3 * j + 3] @ p.coef[:, C], resid[:, C])
             # its whole response leaves the data for every later hop
-            rows = np.stack([bank.h[p.m], bank.dt[p.m], bank.dw[p.m]])
+            rows = bank.hdd[p.m]
             a = p.t - bank.pre - st.b0
             mcol = p.coef.T @ rows  # (C + 1, pre + post)
             u0 = max(0, a)
