@@ -29,7 +29,8 @@ HELP = "simulate the pad: a scenario on a sensor profile -> a recording with its
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", required=True, metavar="S", help="scenario YAML (see scenarios/)")
     p.add_argument("--out", required=True, metavar="REC", help="recording to write (.csv, or .mcap)")
-    p.add_argument("--profile", metavar="P", help="sensor profile YAML (default: the scenario's, else the packaged default)")
+    p.add_argument("--profile", metavar="P", help="sensor profile YAML, or a packaged one by name: default, coffee_ring, dense "
+                   "(default: the scenario's, else the packaged default)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--participants", type=int, metavar="N", help="override the number of participants")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")

@@ -50,7 +50,7 @@ def _peak_snr(e: SpikeEvent) -> float:
 
 
 class SpikeDetector(Transform):
-    description: ClassVar[str] = "valid-peak detector: pulses coincident on the four channels"
+    description: ClassVar[str] = "hair pulses coincident on the four channels: valid peaks, or template pursuit for dense trains"
     inputs: ClassVar[dict[str, type[Message]]] = {"samples": SampleBlock}
     outputs: ClassVar[dict[str, type[Message]]] = {"spike": Spike}
 

@@ -7,7 +7,7 @@
 version: 1
 name: dense
 seed: 11
-profile: ../bioai2d/profiles/dense.yaml   # the fast-recovering pad (packaged with bioai2d)
+profile: dense            # the packaged fast-recovering pad (bioai2d/profiles/dense.yaml)
 region: [20, 20, 80, 80]
 participants:
   count: 1

@@ -185,3 +185,16 @@ async def test_stages_see_the_profile_and_a_new_one_on_reload(tmp_path):
     rt = Runtime(load_config(write(tmp_path, "e.yaml", SCENE.format(sensor="", pause=0))))
     rt.build()
     assert ProfileProbe.seen == [default_profile()]
+
+
+def test_a_packaged_profile_by_name_and_the_dense_pad(tmp_path):
+    dense = load_profile("dense")
+    assert dense.name == "dense" and dense.hairs.recovery == 0.003
+    assert dense.band == default_profile().band  # the rest is the default pad
+    # a scenario next to no such file names the packaged one
+    from bioai2d.sensor.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "dense.yaml")
+    assert sc.profile == "dense"
+    with pytest.raises(ConfigError, match="nosuchpad"):
+        load_profile(tmp_path / "nosuchpad")

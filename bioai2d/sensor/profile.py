@@ -354,10 +354,16 @@ def profile_from_data(data: Any, *, file: str, lines: Any, base: Loc = (),
 
 
 def load_profile(path: str | Path) -> SensorProfile:
-    """Read and validate a profile file; ConfigError with one FILE:LINE line per problem."""
+    """Read and validate a profile file; ConfigError with one FILE:LINE line per problem.
+
+    A bare name with no such file (``dense``, ``coffee_ring``, ``default``) is
+    the packaged profile of that name, so a scenario can name one from a wheel."""
     from ..config import read_yaml_file
 
     path = Path(path)
+    packaged = DEFAULT_PROFILE_PATH.parent / f"{path.name}.yaml"
+    if not path.is_file() and path.suffix == "" and packaged.is_file():
+        path = packaged
     data, lines = read_yaml_file(path, "sensor profile")
     return profile_from_data(data, file=str(path), lines=lines, base_dir=path.parent)
 
