@@ -456,7 +456,7 @@ class TrainDetector:
         # templates the pursuit may use, and those that are pulses (None: all)
         self._allowed, self._pulses = self._shape_set()
         self._explained = 0.0  # the last match's share of the energy around it
-        self._last_fit: tuple = ([], None, None)  # (pulse ids, design, coefficients) of the last joint fit
+        self._last_fit: tuple = ([], None, None)  # (pulses, design, coefficients) of the last joint fit
 
     def _fix_history(self) -> None:
         st = self.state
@@ -828,7 +828,8 @@ class TrainDetector:
     def _fit_of(self, R: np.ndarray, lo: int, pulses: list[_Pulse]) -> tuple[np.ndarray, np.ndarray]:
         """(design, coefficients) of ``pulses``' joint fit: the last fit's if it was theirs."""
         key, A, coef = self._last_fit
-        if key == [id(p) for p in pulses]:
+        # by identity of the objects held (an id() of a freed pulse can come back)
+        if len(key) == len(pulses) and all(a is b for a, b in zip(key, pulses)):
             return A, coef
         A = self._design(R.shape[0], lo, pulses, fit_only=False)
         return A, np.vstack([p.coef for p in pulses])
@@ -855,7 +856,7 @@ class TrainDetector:
         except np.linalg.LinAlgError:
             Ginv = np.linalg.pinv(G)
         coef = Ginv @ (Ar.T @ Rr)  # (3J, C + 1)
-        self._last_fit = ([id(p) for p in pulses], A, coef)
+        self._last_fit = (list(pulses), A, coef)
         gains = noise.gains(self.bank)
         keep = np.ones(len(pulses), bool)
         for j, p in enumerate(pulses):
