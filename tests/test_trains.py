@@ -239,3 +239,32 @@ def test_a_fast_stroke_is_located_and_tracked_through_the_train_method():
     assert n == 100 and within >= 0.95 and tracks == 1.0
     within_peaks, _, _, _ = _stroke_row("peaks", sk, loc, 1000)
     assert within_peaks < 0.5
+
+
+def test_the_dense_simulated_pad_gives_dense_trains_the_train_method_finds():
+    # profiles/dense.yaml: hairs that recover in 3 ms, so a fast stroke fires nearly every hair
+    from bioai2d.sensor.profile import load_profile
+    from bioai2d.sensor.scenario import scenario_from_data
+    from bioai2d.sensor.simulator import simulate
+
+    class _Lines:
+        def line(self, loc):
+            return 0
+
+    sc = scenario_from_data({"version": 1, "seed": 4, "region": [20, 20, 80, 80], "participants": {"count": 1},
+                             "session": [{"rest": 0.5}, {"gesture": "stroke", "emotion": "negative", "duration": 3}]},
+                            file="<test>", lines=_Lines())
+    prof = load_profile("dense")
+    rec = simulate(prof, sc)
+    t = np.sort(rec.pulses.t)
+    assert np.median(1.0 / np.diff(t)) > 60  # pulses/s while stroking: dense
+    y = BandpassFilter(rec.rate, *prof.band, 4).process(rec.samples)
+    got, n = {}, {}
+    for name, det in (("train", _detector()), ("peaks", SpikeDetector(DetectorConfig.from_ms(FS, floor=2e-5), 4))):
+        idx = np.array([e.index for e in _run(det, y, sizes=(1000,))])
+        lag = np.median([idx[np.abs(idx - x).argmin()] - x for x in t * FS])
+        got[name] = np.mean([np.abs(idx - x - lag).min() <= 15 for x in t * FS])
+        n[name] = idx.size
+    assert got["train"] >= 0.9 and got["train"] > got["peaks"] + 0.2, got
+    # the debris the simulator's slow humps leave (docs/detector.md, "What is still short"), bounded
+    assert n["train"] <= 1.5 * t.size, n
