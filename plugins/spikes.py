@@ -214,14 +214,15 @@ class SpikeDetector(Transform):
     @property
     def counters(self) -> dict[str, int]:
         """Health counters: input values treated as 0, pulses rejected, spikes emitted
-        (train: also hops that hit max_pulses, ``overflow``)."""
+        (train: also hops that hit max_pulses, ``overflow``; noise windows of a train
+        that never paused, ``stuck``; and of mostly mains hum, ``hum``)."""
         out = {"non_finite": 0, "rejected": 0, "emitted": 0}
         if self.params.method == "train":
-            out["overflow"] = 0
+            out.update(overflow=0, stuck=0, hum=0)
         if self._kernel is None:
             return out
         st = self._kernel.state
         out.update(non_finite=st.non_finite, rejected=st.rejected, emitted=st.emitted)
         if isinstance(st, TrainState):
-            out["overflow"] = st.overflow
+            out.update(overflow=st.overflow, stuck=st.stuck, hum=st.hum)
         return out

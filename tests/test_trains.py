@@ -165,8 +165,13 @@ def test_hum_larger_than_the_pulses_makes_no_flood():
     tr = render_train(20, 1.0, "dog", seconds=3.0, seed=5)
     t = np.arange(len(tr.samples)) / FS
     hum = BandpassFilter(FS).process(0.05 * np.sin(2 * np.pi * 50 * t)[:, None] * np.array([1.0, 0.9, 1.1, 1.0]))
-    ev = _run(_detector(), tr.samples + hum)
+    det = _detector()
+    ev = _run(det, tr.samples + hum)
     assert len(ev) <= len(tr.t)
+    assert det.state.hum >= 10  # of the 15 noise windows, counted
+    clean = _detector()
+    _run(clean, tr.samples)
+    assert clean.state.hum == 0
 
 
 def test_clipped_channels_make_no_flood():

@@ -109,6 +109,8 @@ QUIET = 1.0
 QUIET_FILL = 0.25
 #: ... unless this many windows in a row have none (a train that never stops).
 STUCK_WINDOWS = 10
+#: A noise window with this share of its power at the mains frequencies is counted (``hum``).
+HUM_SHARE = 0.5
 #: Shape votes (TrainDetector._vote, _shape_set): a pulse with at least
 #: VOTE_SNR whose fit its neighbours inflate less than VOTE_INFL votes (every
 #: VOTE_EVERY-th such pulse once the ballot is full) if one template explains
@@ -425,6 +427,7 @@ class TrainState:
     overflow: int = 0  # hops that hit max_pulses
     busy: int = 0  # noise windows in a row with too few quiet samples
     stuck: int = 0  # noise windows estimated unmasked (no pause for STUCK_WINDOWS windows)
+    hum: int = 0  # noise windows whose power is mostly mains (HUM_SHARE)
     votes: deque = field(default_factory=lambda: deque(maxlen=VOTES_KEPT))  # strong pulses' templates
     vote_tick: int = 0  # pulses eligible to vote so far
 
@@ -457,6 +460,7 @@ class TrainDetector:
         self._allowed, self._pulses = self._shape_set()
         self._explained = 0.0  # the last match's share of the energy around it
         self._last_fit: tuple = ([], None, None)  # (pulses, design, coefficients) of the last joint fit
+        self._mains_basis: np.ndarray | None = None
 
     def _fix_history(self) -> None:
         st = self.state
@@ -575,9 +579,27 @@ class TrainDetector:
                 if quiet.sum() >= QUIET_FILL * W:
                     st.history.append(_window_estimate(res, quiet, L))
                     self._noise = None
+                if self._mains_share(st.buf[a:b, -1]) > HUM_SHARE:
+                    st.hum += 1
             st.win_next = w + 1
         for k in [k for k in st.win_fill if k < st.win_next]:
             del st.win_fill[k]
+
+    def _mains_share(self, s: np.ndarray) -> float:
+        """The share of a window's power (the sum channel) at 50 or 60 Hz and their
+        3rd harmonics: mains hum the band-pass let through (its 50 Hz edge is -3 dB)."""
+        basis = self._mains_basis
+        if basis is None or basis.shape[1] != s.size:
+            t = np.arange(s.size) / self.config.rate
+            fs = [f for f in (50.0, 60.0, 150.0, 180.0) if f < self.config.rate / 2]
+            basis = np.array([g(2 * np.pi * f * t) for f in fs for g in (np.cos, np.sin)])
+            self._mains_basis = basis
+        x = s - s.mean()
+        total = float(x @ x)
+        if not total > 0:
+            return 0.0
+        c = basis @ x
+        return float(2.0 * (c @ c) / (s.size * total))
 
     # --------------------------------------------------------------- main
     def step(self, index: int, block: np.ndarray) -> list[SpikeEvent]:
