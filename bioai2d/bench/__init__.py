@@ -94,7 +94,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--warmup", type=float, default=3.0)
     p.add_argument("--png", default="bench_cpu.png")
     p = sub.add_parser("pareto", help="run time against error for the filter, detector, locator, CWT and model knobs")
-    p.add_argument("--sections", default="filter,detector,locator,cwt,classifier")
+    p.add_argument("--sections", default="filter,detector,locator,cwt,classifier",
+                   help="comma-separated; detector includes trains (dense trains, two fingers) and strokes, "
+                   "which also run alone")
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--models", default="", help="comma-separated extra ONNX models for the classifier section")

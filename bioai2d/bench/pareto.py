@@ -369,6 +369,10 @@ def bench_pareto(sections: str = "filter,detector,locator,cwt,classifier", durat
         elif s == "detector":
             out[s] = "\n\n".join([section_detector(rec, weak, repeats), section_trains(seed=seed),
                                     section_strokes(seed=seed)])
+        elif s == "trains":
+            out[s] = section_trains(seed=seed)
+        elif s == "strokes":
+            out[s] = section_strokes(seed=seed)
         elif s == "locator":
             out[s] = section_locator(seed=seed)
         elif s == "cwt":
