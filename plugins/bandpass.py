@@ -30,6 +30,8 @@ class BandpassHandover:
     high: float
     order: int
     state: BandpassState
+    notch: tuple[float, ...] = ()
+    notch_q: float = 30.0
 
 
 class Bandpass(Transform):
@@ -52,6 +54,11 @@ class Bandpass(Transform):
             le=16,
             description="prototype order (scipy's meaning): 2*order poles, order second-order sections",
         )
+        notch_hz: tuple[float, ...] = Field(
+            (), max_length=8,
+            description="frequencies (Hz) to notch out: mains hum, e.g. [50, 150] or [60, 180] (default none)",
+        )
+        notch_q: float = Field(30.0, gt=0, le=1000, allow_inf_nan=False, description="the notches' quality factor")
 
         @field_validator("high")
         @classmethod
@@ -67,7 +74,7 @@ class Bandpass(Transform):
 
     def _new_filter(self, rate: float) -> BandpassFilter:
         p = self.params
-        return BandpassFilter(rate, p.low, p.high, p.order)
+        return BandpassFilter(rate, p.low, p.high, p.order, tuple(p.notch_hz), p.notch_q)
 
     def process(self, port: str, msg: Message) -> Emitted:
         if not isinstance(msg, SampleBlock):
@@ -94,7 +101,7 @@ class Bandpass(Transform):
         f = self._filter
         if f is None or f.state is None:
             return None
-        return BandpassHandover(f.rate, f.low, f.high, f.order, f.state.copy())
+        return BandpassHandover(f.rate, f.low, f.high, f.order, f.state.copy(), f.notch, f.notch_q)
 
     def restore(self, state: Any) -> None:
         """Continue a predecessor's stream.
@@ -108,6 +115,7 @@ class Bandpass(Transform):
             return
         f = self._new_filter(state.rate)
         p = self.params
-        same = (float(p.low), float(p.high), int(p.order)) == (state.low, state.high, state.order)
+        same = ((float(p.low), float(p.high), int(p.order), tuple(float(v) for v in p.notch_hz), float(p.notch_q))
+                == (state.low, state.high, state.order, tuple(state.notch), state.notch_q))
         f.adopt(state.state, same_design=same)
         self._filter = f

@@ -100,6 +100,10 @@ class SpikeDetector(Transform):
             "the templates are that filter's response to a pulse",
         )
         band_order: int = Field(4, ge=1, le=12, description="train: the upstream bandpass stage's order")
+        band_notch_hz: tuple[float, ...] = Field(
+            (), max_length=8, description="train: the upstream bandpass stage's notch_hz (Hz)")
+        band_notch_q: float = Field(30.0, gt=0, le=1000, allow_inf_nan=False,
+                                    description="train: the upstream bandpass stage's notch_q")
         hop_ms: float = Field(
             20.0, gt=0, le=1000, allow_inf_nan=False,
             description="train: pulses are committed in hops of this length (ms)",
@@ -134,7 +138,8 @@ class SpikeDetector(Transform):
             return TrainConfig.from_ms(
                 rate, threshold=p.threshold, min_channel_snr=p.min_channel_snr, floor=p.floor,
                 hop_ms=p.hop_ms, lookahead_ms=max(p.lookahead_ms, 1e3 / rate), noise_window_ms=p.noise_window_ms,
-                noise_windows=p.noise_windows, max_pulses=p.max_pulses, band=p.band_hz, order=p.band_order)
+                noise_windows=p.noise_windows, max_pulses=p.max_pulses, band=p.band_hz, order=p.band_order,
+                notch=p.band_notch_hz, notch_q=p.band_notch_q)
         return DetectorConfig.from_ms(
             rate,
             threshold=p.threshold,

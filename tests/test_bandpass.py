@@ -234,3 +234,54 @@ def test_without_the_private_kernel_the_public_function_gives_the_same(monkeypat
     fast = _run_split(x, [333] * 13)
     monkeypatch.setattr(bp, "_KERNEL", False)  # as if scipy had moved it
     assert _run_split(x, [333] * 13).tobytes() == fast.tobytes()
+
+
+# ------------------------------------------------------------------ mains notch
+def _gain_db(f: BandpassFilter, hz: float) -> float:
+    t = np.arange(40000) / RATE
+    y = f.process(np.sin(2 * np.pi * hz * t)[:, None])[20000:, 0]  # past the notch's own settling
+    return 20 * np.log10(np.sqrt(2) * y.std())
+
+
+def test_a_notch_removes_the_mains_and_keeps_the_band():
+    plain, notched = BandpassFilter(RATE), BandpassFilter(RATE, notch=(50.0, 150.0))
+    assert notched.sos.shape[0] == plain.sos.shape[0] + 2
+    assert _gain_db(notched, 50.0) < _gain_db(plain, 50.0) - 30
+    assert _gain_db(notched, 150.0) < _gain_db(plain, 150.0) - 30
+    for hz in (100.0, 250.0, 400.0):
+        assert abs(_gain_db(notched, hz) - _gain_db(plain, hz)) < 0.5
+
+
+@settings(max_examples=30, deadline=None)
+@given(sizes=st.lists(st.integers(min_value=1, max_value=3000), min_size=1, max_size=40))
+def test_a_notched_filter_is_bit_identical_for_any_split(sizes):
+    x = _signal(3000, seed=3, nan_lead=True)
+    whole = BandpassFilter(RATE, notch=(60.0,)).process(x)
+    f = BandpassFilter(RATE, notch=(60.0,))
+    out, i = [], 0
+    for s in sizes:
+        out.append(f.process(x[i: i + s]))
+        i += s
+    out.append(f.process(x[i:]))
+    assert np.concatenate(out).tobytes() == whole.tobytes()
+
+
+def test_bad_notches_are_refused_with_a_message():
+    with pytest.raises(ConfigError, match="notch must lie"):
+        design_bandpass(RATE, notch=(6000.0,))
+    with pytest.raises(ConfigError, match="notch_q"):
+        design_bandpass(RATE, notch=(50.0,), notch_q=0.0)
+    with pytest.raises(pydantic.ValidationError, match="notch_q"):
+        Bandpass.Params(notch_hz=(50.0,), notch_q=-1.0)
+    with pytest.raises(pydantic.ValidationError, match="notch_hz"):
+        Bandpass.Params(notch_hz=tuple(float(f) for f in range(50, 500, 50)))  # more than 8
+
+
+def test_hot_swap_to_a_notch_is_a_new_design_and_does_not_ring():
+    x = np.full((8000, 4), [0.8, -0.4, 1.1, 0.3])
+    a = Bandpass(Bandpass.Params(), StageContext(node="f"))
+    a.process("samples", SampleBlock(index=0, rate=RATE, data=x[:4000]))
+    b = Bandpass(Bandpass.Params(notch_hz=(50.0,)), StageContext(node="f"))
+    b.restore(a.state())
+    (_, y), = b.process("samples", SampleBlock(index=4000, rate=RATE, data=x[4000:]))
+    assert np.max(np.abs(y.data)) < 1e-9

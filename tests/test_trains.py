@@ -273,3 +273,21 @@ def test_the_dense_simulated_pad_gives_dense_trains_the_train_method_finds():
     assert got["train"] >= 0.9 and got["train"] > got["peaks"] + 0.2, got
     # the debris the simulator's slow humps leave (docs/detector.md, "What is still short"), bounded
     assert n["train"] <= 1.5 * t.size, n
+
+
+def test_a_notch_before_the_detector_lets_pulses_through_hum_twenty_times_their_size():
+    # the band-pass stage's notch_hz, and the spike stage told of it (band_notch_hz)
+    import dataclasses
+
+    raw = render_train(60, 1.0, "dog", seconds=5.0, seed=5, band=None)
+    t = np.arange(len(raw.samples)) / FS
+    hum = 20 * 0.01 / 4 * (np.sin(2 * np.pi * 50 * t + 0.3) + 0.3 * np.sin(2 * np.pi * 150 * t))
+    x = raw.samples + hum[:, None] * np.array([1.0, 0.9, 1.1, 1.0])
+    notch = (50.0, 150.0)
+    y = BandpassFilter(FS, notch=notch).process(x)
+    det = TrainDetector(TrainConfig.from_ms(FS, floor=2e-5, notch=notch), 4)
+    # after the notches' own start-up (their time constant Q / (pi f) is 0.2 s)
+    s = _score(dataclasses.replace(raw, start=2.0), _run(det, y))
+    assert s["recall"] >= 0.98 and s["precision"] >= 0.98, s
+    unnotched = _run(_detector(), BandpassFilter(FS).process(x))
+    assert len(unnotched) < 0.1 * len(raw.t)  # without it: no flood, and no pulses

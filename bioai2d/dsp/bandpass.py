@@ -49,11 +49,14 @@ from ..errors import ConfigError, InputError
 SANE_LIMIT = 1.0e6
 
 
-def design_bandpass(rate: float, low: float = 50.0, high: float = 600.0, order: int = 4) -> np.ndarray:
+def design_bandpass(rate: float, low: float = 50.0, high: float = 600.0, order: int = 4,
+                    notch: tuple[float, ...] = (), notch_q: float = 30.0) -> np.ndarray:
     """Second-order sections of a Butterworth bandpass; raises ConfigError naming the bad field.
 
     ``order`` is the prototype order (scipy's meaning): the result has
-    ``order`` sections and ``2 * order`` poles.
+    ``order`` sections and ``2 * order`` poles. ``notch``: frequencies (Hz)
+    each removed by one more section, a notch of quality ``notch_q`` (mains hum
+    at 50/60 Hz and its odd harmonics, which the 50 Hz edge lets through).
     """
     rate = float(rate)
     if not math.isfinite(rate) or rate <= 0:
@@ -73,9 +76,21 @@ def design_bandpass(rate: float, low: float = 50.0, high: float = 600.0, order: 
             f"bandpass: high ({high:g} Hz) must be below the Nyquist frequency "
             f"(rate/2 = {rate / 2:g} Hz)"
         )
-    from scipy.signal import butter
+    from scipy.signal import butter, iirnotch
 
-    return butter(int(order), [low, high], btype="bandpass", fs=rate, output="sos")
+    sos = butter(int(order), [low, high], btype="bandpass", fs=rate, output="sos")
+    notch = tuple(float(f) for f in notch)
+    if notch:
+        if not (math.isfinite(notch_q) and notch_q > 0):
+            raise ConfigError(f"bandpass: notch_q must be a positive quality factor, got {notch_q!r}")
+        rows = []
+        for f in notch:
+            if not (math.isfinite(f) and 0 < f < rate / 2):
+                raise ConfigError(f"bandpass: a notch must lie between 0 and rate/2 = {rate / 2:g} Hz, got {f!r}")
+            b, a = iirnotch(f, float(notch_q), fs=rate)
+            rows.append(np.r_[b, a])
+        sos = np.vstack([sos, np.array(rows)])
+    return sos
 
 
 _KERNEL = None
@@ -151,11 +166,13 @@ class BandpassFilter:
     low: float = 50.0
     high: float = 600.0
     order: int = 4
+    notch: tuple[float, ...] = ()
+    notch_q: float = 30.0
     sos: np.ndarray = field(init=False, repr=False)
     state: BandpassState | None = field(init=False, default=None, repr=False)
 
     def __post_init__(self) -> None:
-        self.sos = design_bandpass(self.rate, self.low, self.high, self.order)
+        self.sos = design_bandpass(self.rate, self.low, self.high, self.order, self.notch, self.notch_q)
         from scipy.signal import sosfilt_zi
 
         self._zi_unit = sosfilt_zi(self.sos)  # (n_sections, 2): steady state for x = 1

@@ -180,13 +180,14 @@ def _raw_pulse(family: str, u: np.ndarray) -> np.ndarray:
 
 @lru_cache(maxsize=8)
 def make_bank(rate: float, band: tuple[float, float] | None, order: int, widths_ms: tuple[float, ...],
-              pre: int, post: int, fit: int) -> Bank:
-    """The template bank for a stream at ``rate`` after the band-pass ``band`` (Hz; None: raw)."""
+              pre: int, post: int, fit: int, notch: tuple[float, ...] = (), notch_q: float = 30.0) -> Bank:
+    """The template bank for a stream at ``rate`` after the band-pass ``band`` (Hz; None: raw)
+    with its ``notch`` es (see :func:`bioai2d.dsp.bandpass.design_bandpass`)."""
     from scipy.signal import sosfilt
 
     from .bandpass import design_bandpass
 
-    sos = design_bandpass(rate, band[0], band[1], order) if band else None
+    sos = design_bandpass(rate, band[0], band[1], order, notch, notch_q) if band else None
     # Templates are aligned at the raw pulse's centre (plus the band-pass's
     # own delay), not at their largest sample: a wide pulse's largest lobe
     # after the band-pass jumps from one lobe to the next as the width grows,
@@ -278,6 +279,8 @@ class TrainConfig:
     max_pulses: int = 24
     band: tuple[float, float] | None = (50.0, 600.0)
     order: int = 4
+    notch: tuple[float, ...] = ()  # the band-pass's notches (Hz), if it has any
+    notch_q: float = 30.0
     widths_ms: tuple[float, ...] = tuple(round(0.1 * 1.25 ** i, 4) for i in range(14))
 
     def __post_init__(self) -> None:
@@ -321,14 +324,14 @@ class TrainConfig:
 
     def bank(self) -> Bank:
         return make_bank(float(self.rate), self.band, int(self.order), tuple(self.widths_ms),
-                         self.pre, self.post, self.fit_post)
+                         self.pre, self.post, self.fit_post, tuple(float(f) for f in self.notch), float(self.notch_q))
 
     @classmethod
     def from_ms(cls, rate: float, threshold: float = 5.0, gate: float = 4.0, guard: float = 0.25,
                 min_channel_snr: float = 3.0, floor: float = 1e-3, hop_ms: float = 20.0,
                 lookahead_ms: float = 12.0, fit_post_ms: float = 6.0, noise_window_ms: float = 200.0,
                 noise_windows: int = 5, max_pulses: int = 24, band=(50.0, 600.0), order: int = 4,
-                widths_ms=None) -> "TrainConfig":
+                widths_ms=None, notch=(), notch_q: float = 30.0) -> "TrainConfig":
         if not (math.isfinite(rate) and rate > 0):
             raise ConfigError(f"spike detector: sample rate must be positive, got {rate!r}")
         s = lambda ms, lo=1: max(lo, int(round(ms * 1e-3 * rate)))  # noqa: E731
@@ -338,7 +341,8 @@ class TrainConfig:
                    min_channel_snr=float(min_channel_snr), floor=float(floor), hop=s(hop_ms),
                    lookahead=max(fit_post, s(lookahead_ms)), fit_post=fit_post, window=s(noise_window_ms, 8),
                    history=int(noise_windows), max_pulses=int(max_pulses),
-                   band=None if band is None else (float(band[0]), float(band[1])), order=int(order), **kw)
+                   band=None if band is None else (float(band[0]), float(band[1])), order=int(order),
+                   notch=tuple(float(f) for f in notch), notch_q=float(notch_q), **kw)
 
 
 # -------------------------------------------------------------------- noise
