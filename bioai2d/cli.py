@@ -172,7 +172,7 @@ async def _serve(config: GraphConfig, overrides: list[str]) -> int:
 async def _process(config: GraphConfig) -> int:
     from .runtime import Runtime
 
-    rt = Runtime(config)
+    rt = Runtime(config, stop_on_config_error=True)
     rt.build()
     await rt.run()
     return 0

@@ -344,3 +344,17 @@ def test_convert_keeps_gaps_and_refuses_csv_for_a_gappy_recording(tmp_path: Path
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"{path}:") and "1 gap(s)" in err and "CSV" in err
     assert not (tmp_path / "out.csv").exists()
+
+
+def test_process_ends_with_one_message_on_a_setting_the_stream_makes_impossible(demo: Path, tmp_path: Path,
+                                                                               capsys) -> None:
+    # a band edge above the recording's Nyquist frequency is only known wrong at its first block:
+    # the run ends there with one line naming the node (exit 2), not a stage restarted every 5 s
+    scene = str(demo / "scene.yaml")
+    out = tmp_path / "events.jsonl"
+    for override, words in (("filter.high=6000", "filter: bandpass: high (6000 Hz) must be below"),
+                            ("filter.notch_hz=[5000]", "filter: bandpass: a notch must lie")):
+        rc = main(["process", scene, "--input", str(demo / "demo.csv"), "--out", str(out), "--set", override])
+        err = capsys.readouterr().err
+        assert rc == 2 and words in err, err
+        assert err.count(words) == 1 and "restart_in" not in err

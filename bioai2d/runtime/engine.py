@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 from typing import Any, AsyncIterator, Callable
 
 from ..config import EdgeSpec, GraphConfig, NodeSpec
-from ..errors import Bioai2dError, UserError
+from ..errors import Bioai2dError, ConfigError, UserError
 from ..messages import Message, SampleBlock, Status
 from ..metrics import Histogram
 from ..stage import AsyncTransform, Sink, Source, Stage, StageContext, Transform
@@ -139,8 +139,13 @@ class Node:
 class Runtime:
     """A running graph. ``await run()`` until the sources are exhausted or ``stop()``."""
 
-    def __init__(self, config: GraphConfig, status_history: int = 1000):
+    def __init__(self, config: GraphConfig, status_history: int = 1000, stop_on_config_error: bool = False):
         self.config = config
+        #: ``bioai2d process``: a setting a stage finds impossible once it sees the
+        #: stream (a band edge above the rate's Nyquist frequency) fails the same
+        #: after every restart, so the run ends with that one message instead
+        #: (the daemon keeps its restart policy: a hot reload can fix the config)
+        self.stop_on_config_error = stop_on_config_error
         self.nodes: dict[str, Node] = {}
         self.edges: list[Edge] = []
         self.gate = asyncio.Event()
@@ -451,6 +456,14 @@ class Runtime:
 
     async def _recover(self, node: Node, exc: BaseException) -> None:
         """Report a failure, wait out the backoff, replace the stage by a fresh one."""
+        if self.stop_on_config_error and isinstance(exc, ConfigError):
+            # every other task ends now; this one ends with the error, which
+            # wait() raises once all are done (run() then stops the sinks)
+            me = asyncio.current_task()
+            for n in self.nodes.values():
+                if n.task is not None and n.task is not me and not n.task.done():
+                    n.task.cancel()
+            raise ConfigError(f"{node.name}: {exc}") from exc
         self._failed(node, exc)
         await self._restart(node)
 
@@ -461,6 +474,8 @@ class Runtime:
         delay = node.restart_in = self._backoff(node)
         where = str(exc) if isinstance(exc, Bioai2dError) else f"{type(exc).__name__}: {exc}"
         log.debug("stage %s failed", node.name, exc_info=exc)
+        if self.stop_on_config_error and isinstance(exc, ConfigError):
+            return  # it comes back in the node's own task, which ends the run with it (_recover)
         self.report(node.name, "error", error=where, restart_in=delay, errors=node.stats.errors)
 
     async def _restart(self, node: Node) -> None:
