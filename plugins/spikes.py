@@ -137,7 +137,7 @@ class SpikeDetector(Transform):
         if p.method == "train":
             return TrainConfig.from_ms(
                 rate, threshold=p.threshold, min_channel_snr=p.min_channel_snr, floor=p.floor,
-                hop_ms=p.hop_ms, lookahead_ms=max(p.lookahead_ms, 1e3 / rate), noise_window_ms=p.noise_window_ms,
+                hop_ms=p.hop_ms, lookahead_ms=p.lookahead_ms, noise_window_ms=p.noise_window_ms,
                 noise_windows=p.noise_windows, max_pulses=p.max_pulses, band=p.band_hz, order=p.band_order,
                 notch=p.band_notch_hz, notch_q=p.band_notch_q)
         return DetectorConfig.from_ms(

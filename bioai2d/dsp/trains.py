@@ -136,18 +136,16 @@ class Bank:
     """Filtered pulse templates on a common frame ``[-pre, post)`` around their anchor.
 
     ``h`` (M, pre + post): the responses, the anchor at column ``pre``, scaled
-    to +-1 at their peak (column ``pre + peak[m]``); ``dt`` their time
-    derivatives; ``dw`` their derivatives in log width (from the neighbouring
-    widths of the same family); ``lobes[m]`` the offsets of template m's
-    lobes from its anchor; ``fit`` the number of columns after the anchor a
-    fit uses."""
+    to +-1 at their peak (column ``pre + peak[m]``); ``hdd`` (M, 3, pre + post)
+    each with its time derivative and its derivative in log width (from the
+    neighbouring widths of the same family): a pulse's three columns;
+    ``lobes[m]`` the offsets of template m's lobes from its anchor; ``fit`` the
+    number of columns after the anchor a fit uses."""
 
     pre: int
     post: int
     fit: int
     h: np.ndarray
-    dt: np.ndarray
-    dw: np.ndarray
     lobes: tuple[np.ndarray, ...]
     names: tuple[str, ...]
     h2cum: np.ndarray  # (M, pre + fit + 1): running sum of h^2 over the fit part, from 0
@@ -158,7 +156,7 @@ class Bank:
     pair_d: np.ndarray
     pair_h: np.ndarray  # (K, pre + fit): the pairs' templates (their fit part)
     hth: np.ndarray  # (M,): |h|^2 over the fit part
-    hdd: np.ndarray  # (M, 3, pre + post): h, dt and dw stacked (a pulse's three columns)
+    hdd: np.ndarray  # (M, 3, pre + post): h, d/dt and d/dlog(width) stacked
     acf: np.ndarray  # (M, pre + fit): each fit part's autocorrelation (its noise under correlated noise)
 
     @property
@@ -254,9 +252,9 @@ def make_bank(rate: float, band: tuple[float, float] | None, order: int, widths_
     F = np.fft.rfft(fitp, 2 * L, axis=1)
     acf = np.fft.irfft(F * np.conj(F), 2 * L, axis=1)[:, :L]
     hdd = np.ascontiguousarray(np.stack([h, dt, dw], axis=1))
-    for arr in (h, dt, dw, h2cum, peak, pair_m, pair_d, pair_h, hth, acf, hdd):
+    for arr in (h, h2cum, peak, pair_m, pair_d, pair_h, hth, acf, hdd):
         arr.setflags(write=False)
-    return Bank(pre, post, fit, h, dt, dw, tuple(lobes), tuple(names), h2cum, reach, peak, len(widths_ms),
+    return Bank(pre, post, fit, h, tuple(lobes), tuple(names), h2cum, reach, peak, len(widths_ms),
                 pair_m, pair_d, pair_h, hth, hdd, acf)
 
 
@@ -359,17 +357,12 @@ class TrainNoise:
     def gains(self, bank: Bank) -> np.ndarray:
         """Per template: sigma(amplitude) / sigma(sample) = sqrt(h'Th) / h'h on its fit part."""
         if self._gain is None:
-            rho = self._rho_fn()
-            hth = bank.hth
-            if rho is None:
-                q = hth
-            else:
-                rho = rho[: bank.pre + bank.fit]
-                # h'Th = sum_l rho_l sum_t h_t h_t+l (both signs of l)
-                w = np.full(rho.size, 2.0)
-                w[0] = 1.0
-                q = np.maximum(bank.acf[:, : rho.size] @ (w * rho), 1e-3 * hth)
-            self._gain = np.sqrt(q) / hth
+            rho = self._rho_fn()[: bank.pre + bank.fit]
+            # h'Th = sum_l rho_l sum_t h_t h_t+l (both signs of l)
+            w = np.full(rho.size, 2.0)
+            w[0] = 1.0
+            q = np.maximum(bank.acf[:, : rho.size] @ (w * rho), 1e-3 * bank.hth)
+            self._gain = np.sqrt(q) / bank.hth
         return self._gain
 
 
@@ -666,25 +659,23 @@ class TrainDetector:
         # residual maximum within its lobes' reach of its anchor: with none
         # there, nothing can be committed (what the lookahead holds is the
         # next hop's), so the hop is skipped, exactly.
-        seg = st.buf[c0: min(c1, he - b0 + bank.reach + 3), C] - st.model[c0: min(c1, he - b0 + bank.reach + 3), C]
+        c2 = min(c1, he - b0 + bank.reach + 3)
+        seg = st.buf[c0:c2, C] - st.model[c0:c2, C]
         gate = max(cfg.gate * noise.sigma_sum, cfg.floor)
         if not (seg.size and np.abs(seg).max() > gate):
             return  # (the usual quiet hop: one max)
         r0 = max(0, c0 - bank.pre)
         R = st.buf[r0:c1] - st.model[r0:c1]  # residual over the window, (n, C + 1)
         lo = b0 + r0  # absolute index of R's first row
-        if self._pulses is not None:
-            pulses = self._decompose(R, lo, c0 - r0, gate, noise, self._pulses, self._allowed)
-        else:
-            pulses = self._decompose(R, lo, c0 - r0, gate, noise, None, None)
+        pulses = self._decompose(R, lo, c0 - r0, gate, noise, self._pulses, self._allowed)
         if self._pulses is None and len(pulses) > 1:
-            # the pad's shape is not known yet and the whole bank found
-            # more than one pulse (one alone is what it is): each family on
-            # its own, and the one whose pulses explain the four channels best for their
-            # number (a pulse must pay for itself: FAMILY_PENALTY threshold^2
-            # per channel; a DoG is nearly two Gaussians of opposite sign)
-            # Scored over the hop and its pulses' fit only: the lookahead's
-            # end holds pulses cut short, left for the next hop.
+            # The pad's shape is not known yet and the whole bank found more
+            # than one pulse (one alone is what it is): each family on its
+            # own, and the one whose pulses explain the four channels best for
+            # their number (a pulse must pay for itself: FAMILY_PENALTY
+            # threshold^2 per channel; a DoG is nearly two Gaussians of
+            # opposite sign), scored over the hop and its pulses' fit only:
+            # the lookahead's end holds pulses cut short, left for the next hop.
             best, pulses = math.inf, []
             nw = bank.widths
             rows = slice(c0 - r0, min(R.shape[0], he - lo + cfg.fit_post))
@@ -760,8 +751,6 @@ class TrainDetector:
         size = np.abs(self.state.model[b: b + n, C]) + np.abs(R[:, C] - r)
         blocked = np.zeros(n, bool)
         blocked[:cstart] = True
-        Lf = bank.pre + bank.fit
-        hf = bank.h[:, :Lf]
         reach = bank.reach
         tries = 0
         while len(pulses) < cfg.max_pulses and tries < 4 * cfg.max_pulses:
@@ -779,7 +768,7 @@ class TrainDetector:
             if v < cfg.guard * size[g0:g1].max():
                 blocked[lo_p:hi_p] = True  # a bank template's misfit on a larger pulse, not a pulse
                 continue
-            m, t, amp = self._match(r, p, hf, use, [q.t - lo for q in pulses])
+            m, t, amp = self._match(r, p, use, [q.t - lo for q in pulses])
             if m < 0 or not abs(amp) > 0:
                 blocked[lo_p:hi_p] = True
                 continue
@@ -792,8 +781,7 @@ class TrainDetector:
             self.state.overflow += 1
         return pulses
 
-    def _match(self, r: np.ndarray, p: int, hf: np.ndarray, use: np.ndarray | None,
-               taken=()) -> tuple[int, int, float]:
+    def _match(self, r: np.ndarray, p: int, use: np.ndarray | None, taken=()) -> tuple[int, int, float]:
         """The template and anchor row that explain most of ``r`` near its maximum at ``p``.
 
         Only templates with a lobe on the maximum (a wide template placed
@@ -803,7 +791,7 @@ class TrainDetector:
         the template inside the window (a pulse at the window's edge)."""
         bank = self.bank
         n = r.size
-        Lf = hf.shape[1]
+        Lf = bank.pre + bank.fit
         pm, pd, ph = bank.pair_m, bank.pair_d, bank.pair_h  # every (template, anchor offset) with a lobe at the maximum
         keep = None if use is None else use[pm]
         if taken:  # no second pulse on a pulse's own anchor (a degenerate fit)
@@ -840,13 +828,12 @@ class TrainDetector:
         self._explained = float(score[k] / max(float(w @ w), _TINY))  # for a vote
         return int(pm[k]), int(p - pd[k]), float(dots[k] / norms[k])
 
-    def _design(self, n: int, lo: int, pulses: list[_Pulse], fit_only: bool) -> np.ndarray:
+    def _design(self, n: int, lo: int, pulses: list[_Pulse]) -> np.ndarray:
+        """The pulses' three columns each (template, d/dt, d/dwidth, whole responses) over ``n`` rows."""
         bank = self.bank
         A = np.zeros((n, 3 * len(pulses)))
-        L = bank.pre + (bank.fit if fit_only else bank.post)
         for j, p in enumerate(pulses):
-            rows = bank.hdd[p.m, :, :L]
-            u0, u1, r = self._place(n, p.t - lo, rows)
+            u0, u1, r = self._place(n, p.t - lo, bank.hdd[p.m])
             if u1 > u0:
                 A[u0:u1, 3 * j: 3 * j + 3] = r.T
         return A
@@ -857,7 +844,7 @@ class TrainDetector:
         # by identity of the objects held (an id() of a freed pulse can come back)
         if len(key) == len(pulses) and all(a is b for a, b in zip(key, pulses)):
             return A, coef
-        A = self._design(R.shape[0], lo, pulses, fit_only=False)
+        A = self._design(R.shape[0], lo, pulses)
         return A, np.vstack([p.coef for p in pulses])
 
     def _fit(self, R: np.ndarray, lo: int, pulses: list[_Pulse], noise: TrainNoise) -> tuple[np.ndarray, np.ndarray]:
@@ -865,7 +852,7 @@ class TrainDetector:
         cfg = self.config
         n = R.shape[0]
         C = self.state.channels
-        A = self._design(n, lo, pulses, fit_only=False)
+        A = self._design(n, lo, pulses)
         # the rows a fit may use: up to fit_post after the last pulse's peak
         last = max(p.t for p in pulses) - lo + cfg.fit_post + 1
         rows = slice(0, min(n, last))
@@ -918,7 +905,8 @@ class TrainDetector:
         for j, p in sorted(enumerate(pulses), key=lambda jp: jp[1].t):
             if not (hs <= p.t < he):
                 continue
-            if self._pulses is None or self._pulses[p.m]:
+            is_pulse = self._pulses is None or bool(self._pulses[p.m])  # else a slow component
+            if is_pulse:
                 self._vote(p, full[:, 3 * j: 3 * j + 3] @ p.coef[:, C], resid[:, C])
             # its whole response leaves the data for every later hop
             rows = bank.hdd[p.m]
@@ -927,7 +915,7 @@ class TrainDetector:
             u0 = max(0, a)
             u1 = min(st.model.shape[0], a + rows.shape[1])
             st.model[u0:u1] += mcol[:, u0 - a: u1 - a].T
-            if self._pulses is None or self._pulses[p.m]:
+            if is_pulse:
                 self._emit(p, resid, lo, noise, gains, out)
 
     # ------------------------------------------------------------- shape
@@ -946,8 +934,7 @@ class TrainDetector:
         st.vote_tick += 1
         if len(st.votes) == st.votes.maxlen and st.vote_tick % VOTE_EVERY:
             return  # a full ballot box takes a sample of the pulses: the cost of a match each
-        m, _, _ = self._match(resid + own, int(np.abs(own).argmax()), self.bank.h[:, : self.bank.pre + self.bank.fit],
-                              None)
+        m, _, _ = self._match(resid + own, int(np.abs(own).argmax()), None)
         if m < 0 or self._explained < VOTE_FIT:
             return  # no one template explains it: two pulses, or a pulse and debris
         st.votes.append(m)
@@ -984,7 +971,8 @@ class TrainDetector:
               out: list[SpikeEvent]) -> None:
         st, cfg, bank = self.state, self.config, self.bank
         C = st.channels
-        a = p.coef[0] * self.bank.h[p.m, self.bank.pre + self.bank.peak[p.m]]  # at the peak (|h| = 1), per column
+        at_peak = bank.hdd[p.m, :, bank.pre + bank.peak[p.m]]  # h (+-1), dt, dw at the peak
+        a = p.coef[0] * at_peak[0]  # amplitudes at the peak, per column
         fit = [float(v) for v in a[:C]]
         s_amp = float(a[C])
         g = gains[p.m] * math.sqrt(p.infl)
@@ -1000,7 +988,7 @@ class TrainDetector:
         t = p.t - lo
         n = resid.shape[0]
         u0, u1 = max(0, t - bank.pre), min(n, t + cfg.fit_post + 1)
-        rows = np.stack([bank.dt[p.m], bank.dw[p.m]])[:, u0 - (t - bank.pre): u1 - (t - bank.pre)]
+        rows = bank.hdd[p.m, 1:, u0 - (t - bank.pre): u1 - (t - bank.pre)]
         f = a[:C] / s_amp if s_amp != 0 else np.zeros(C)
         aux = p.coef[1:, :C] - np.outer(p.coef[1:, C], f)  # (2, C)
         # rank-1: channel k is f_k times the sum, so its residual is compared
@@ -1012,8 +1000,7 @@ class TrainDetector:
         dof = max(1, (u1 - u0) * C)
         misfit = float(((rc / sc) ** 2).sum() / dof)
         peak_row = min(max(t + int(bank.peak[p.m]), 0), n - 1)
-        own = np.array([bank.h[p.m, bank.pre + bank.peak[p.m]], bank.dt[p.m, bank.pre + bank.peak[p.m]], bank.dw[p.m, bank.pre + bank.peak[p.m]]])
-        peak = tuple(float(v) for v in (resid[peak_row, :C] + own @ p.coef[:, :C]))
+        peak = tuple(float(v) for v in (resid[peak_row, :C] + at_peak @ p.coef[:, :C]))
         if not (all(map(math.isfinite, fit)) and math.isfinite(misfit)):
             st.rejected += 1
             return
