@@ -164,8 +164,8 @@ class Bank:
         return self.h.shape[0]
 
 
-def _raw_pulse(family: str, u: np.ndarray) -> np.ndarray:
-    """One family's pulse at ``u`` = time / width (its centre at 0)."""
+def raw_pulse(family: str, u: np.ndarray) -> np.ndarray:
+    """One family's pulse at ``u`` = time / width (its centre at 0), before the band-pass."""
     g = np.exp(-0.5 * u * u)
     if family == "gauss":
         return g
@@ -204,7 +204,7 @@ def make_bank(rate: float, band: tuple[float, float] | None, order: int, widths_
             lead = int(8 * tau) + 8
             n = lead + delay + post + pre + 8
             u = (np.arange(n) - lead) / tau
-            y = _raw_pulse(fam, u)
+            y = raw_pulse(fam, u)
             if sos is not None:
                 y = sosfilt(sos, y)
             k = lead + delay
@@ -890,7 +890,7 @@ class TrainDetector:
             dd = np.sqrt(np.maximum(d[0::3], _TINY))
             rho = np.abs(G[0::3, 0::3] - np.diag(reg[0::3])) / np.outer(dd, dd)
             np.fill_diagonal(rho, 0.0)
-            is_pulse = np.array([self._pulses is None or bool(self._pulses[p.m]) for p in pulses])
+            is_pulse = np.array([self._is_pulse(p) for p in pulses])
             big = np.where((rho > OVERLAP_MIN) & is_pulse[None, :], amp[None, :], 0.0).max(axis=1)
             keep &= ~(amp < cfg.guard * big)
         return coef, keep
@@ -905,8 +905,7 @@ class TrainDetector:
         for j, p in sorted(enumerate(pulses), key=lambda jp: jp[1].t):
             if not (hs <= p.t < he):
                 continue
-            is_pulse = self._pulses is None or bool(self._pulses[p.m])  # else a slow component
-            if is_pulse:
+            if self._is_pulse(p):
                 self._vote(p, full[:, 3 * j: 3 * j + 3] @ p.coef[:, C], resid[:, C])
             # its whole response leaves the data for every later hop
             rows = bank.hdd[p.m]
@@ -915,8 +914,12 @@ class TrainDetector:
             u0 = max(0, a)
             u1 = min(st.model.shape[0], a + rows.shape[1])
             st.model[u0:u1] += mcol[:, u0 - a: u1 - a].T
-            if is_pulse:
+            if self._is_pulse(p):  # asked again: its own vote may have just settled the pad's shape
                 self._emit(p, resid, lo, noise, gains, out)
+
+    def _is_pulse(self, p: _Pulse) -> bool:
+        """A pad's pulse (emitted), not a slow component (see :meth:`_shape_set`)."""
+        return self._pulses is None or bool(self._pulses[p.m])
 
     # ------------------------------------------------------------- shape
     def _vote(self, p: _Pulse, own: np.ndarray, resid: np.ndarray) -> None:
