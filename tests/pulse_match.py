@@ -1,4 +1,5 @@
-"""Shared by the detector and demo-recording tests: matching detected pulses to the truth."""
+"""Shared by the detector and demo-recording tests: matching detected pulses to the truth,
+and feeding a detector in pieces."""
 
 from __future__ import annotations
 
@@ -28,3 +29,13 @@ def match(truth_idx: np.ndarray, got_idx: np.ndarray, tol: int):
                 break
             j += 1
     return pairs, len(pairs) / max(1, truth_idx.size), len(pairs) / max(1, got_idx.size)
+
+
+def step_in_pieces(det, start, chunk, sizes):
+    """``det.step`` over ``chunk`` (first sample at ``start``) in pieces of the next sizes of the iterator ``sizes``."""
+    out, j = [], 0
+    while j < len(chunk):
+        k = next(sizes)
+        out += det.step(start + j, chunk[j : j + k])
+        j += k
+    return out

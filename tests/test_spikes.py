@@ -10,7 +10,7 @@ import pydantic
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from pulse_match import filter_lag, match
+from pulse_match import filter_lag, match, step_in_pieces
 from bioai2d.dsp.spikes import DetectorConfig, SpikeDetector
 from bioai2d.errors import ConfigError, InputError
 from bioai2d.messages import SampleBlock, Spike
@@ -148,16 +148,6 @@ def test_one_sample_blocks_identical():
     assert _key(_events(SpikeDetector(CFG), x, [1] * len(x))) == ref
 
 
-def _step_in_pieces(det, start, chunk, sizes):
-    """``det.step`` over ``chunk`` (first sample at ``start``) in pieces of the next sizes of the iterator ``sizes``."""
-    out, j = [], 0
-    while j < len(chunk):
-        k = next(sizes)
-        out += det.step(start + j, chunk[j : j + k])
-        j += k
-    return out
-
-
 @settings(max_examples=60, deadline=None)
 @given(
     gaps=st.lists(st.tuples(st.integers(1, 1500), st.integers(0, 400)), min_size=1, max_size=8),
@@ -179,7 +169,7 @@ def test_identical_events_with_serial_gaps_for_any_split(gaps, cuts):
     c = itertools.cycle(cuts)
     for start, chunk in chunks:
         ref += ref_det.step(start, chunk)
-        got += _step_in_pieces(det, start, chunk, c)
+        got += step_in_pieces(det, start, chunk, c)
     assert _key(ref + ref_det.flush()) == _key(got + det.flush())
 
 
@@ -508,7 +498,7 @@ def test_touched_events_bit_identical_for_any_split_fit_included(sizes, gaps):
         start = int(piece[0])
         chunk = y[piece]
         want += ref_det.step(start, chunk)
-        got += _step_in_pieces(det, start, chunk, c)
+        got += step_in_pieces(det, start, chunk, c)
     want += ref_det.flush()
     got += det.flush()
     if not gaps:

@@ -4,11 +4,13 @@ pulses, two fingers out of step, split invariance, hand-over, bad input, the sta
 from __future__ import annotations
 
 import functools
+import itertools
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from pulse_match import step_in_pieces
 from bioai2d.dsp.bandpass import BandpassFilter
 from bioai2d.dsp.spikes import DetectorConfig, SpikeDetector
 from bioai2d.dsp.trains import TrainConfig, TrainDetector
@@ -27,20 +29,7 @@ def _detector(**kw) -> TrainDetector:
 
 def _run(det, x: np.ndarray, sizes=(100,), start: int = 0):
     """Feed ``x`` in pieces cycling through ``sizes``; then flush."""
-    out, i, k = [], 0, 0
-    while i < len(x):
-        s = sizes[k % len(sizes)]
-        out += det.step(start + i, x[i: i + s])
-        i += s
-        k += 1
-    return out + det.flush()
-
-
-def _score(train, events):
-    idx = np.array([e.index for e in events])
-    fit = np.array([sum(e.fit) for e in events])
-    split = np.array([np.asarray(e.fit) / sum(e.fit) for e in events]).reshape(-1, 4)
-    return score_events(train, idx, fit, split)
+    return step_in_pieces(det, start, x, itertools.cycle(sizes)) + det.flush()
 
 
 @functools.lru_cache(maxsize=None)
@@ -57,7 +46,7 @@ def _train(rate: float, width: float, family: str, alternate: bool, seconds: flo
 def test_dense_trains_are_found_pulse_by_pulse(rate, width, family, alternate):
     # on a pad touched before: its first pulses have shown the detector their shape
     tr = _train(rate, width, family, alternate, warm=1.0)
-    s = _score(tr, _run(_detector(), tr.samples))
+    s = score_events(tr, _run(_detector(), tr.samples))
     assert s["recall"] >= 0.98 and s["precision"] >= 0.99, s
     assert s["amp_rms"] <= 0.03 and s["split_rms"] <= 0.01, s
 
@@ -65,7 +54,7 @@ def test_dense_trains_are_found_pulse_by_pulse(rate, width, family, alternate):
 def test_the_peak_detector_merges_the_same_train():
     # the reason for the method: on the first case above the seed's way loses most pulses
     tr = _train(150, 1.0, "dog", True, warm=1.0)
-    s = _score(tr, _run(SpikeDetector(DetectorConfig.from_ms(FS, floor=2e-5), 4), tr.samples))
+    s = score_events(tr, _run(SpikeDetector(DetectorConfig.from_ms(FS, floor=2e-5), 4), tr.samples))
     assert s["recall"] < 0.7, s
 
 
@@ -83,7 +72,7 @@ def test_sparse_pulses_agree_with_the_peak_detector():
 def test_two_fingers_out_of_step_are_two_pulses_with_their_own_split():
     tr = _train(20, 1.0, "dog", False, seconds=3.0, overlap=2.0)  # second finger 2 ms after the first
     ev = _run(_detector(), tr.samples)
-    s = _score(tr, ev)
+    s = score_events(tr, ev)
     assert s["recall"] >= 0.95 and s["precision"] >= 0.95, s
     assert s["split_rms"] <= 0.02, s  # each pulse located with its own finger's split
 
@@ -287,7 +276,7 @@ def test_a_notch_before_the_detector_lets_pulses_through_hum_twenty_times_their_
     y = BandpassFilter(FS, notch=notch).process(x)
     det = TrainDetector(TrainConfig.from_ms(FS, floor=2e-5, notch=notch), 4)
     # after the notches' own start-up (their time constant Q / (pi f) is 0.2 s)
-    s = _score(dataclasses.replace(raw, start=2.0), _run(det, y))
+    s = score_events(dataclasses.replace(raw, start=2.0), _run(det, y))
     assert s["recall"] >= 0.98 and s["precision"] >= 0.98, s
     unnotched = _run(_detector(), BandpassFilter(FS).process(x))
     assert len(unnotched) < 0.1 * len(raw.t)  # without it: no flood, and no pulses

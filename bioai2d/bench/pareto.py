@@ -183,10 +183,7 @@ def _train_row(method: str, train, block: int) -> list[float]:
     from ..sensor.pulsetrain import score_events
 
     ev, dt = _train_events(method, train.samples, train.rate, block)
-    idx = np.array([e.index for e in ev])
-    fit = np.array([sum(e.fit) for e in ev])
-    split = np.array([np.asarray(e.fit) / sum(e.fit) for e in ev]).reshape(-1, 4)
-    s = score_events(train, idx, fit, split)
+    s = score_events(train, ev)
     n = int(np.sum(train.t >= train.start))
     return [s["recall"], s["precision"], s["amp_rms"], s["split_rms"], 1e6 * dt / max(1, train.t.size), n]
 

@@ -52,15 +52,17 @@ class PulseTrain:
 
 
 def unit_pulse(family: str, u: np.ndarray) -> np.ndarray:
-    """The family's pulse at u = time / sigma, peak |value| 1."""
-    g = np.exp(-0.5 * u * u)
-    if family == "gauss":
-        return g
-    if family == "dog":
-        return -u * g / np.exp(-0.5)
-    if family == "ricker":
-        return (1.0 - u * u) * g
-    raise ConfigError(f"pulse train: unknown family {family!r} (gauss, dog or ricker)")
+    """The family's pulse at u = time / sigma (the detector's bank shapes), peak |value| 1."""
+    from ..dsp.trains import raw_pulse
+
+    _check_family(family)
+    y = raw_pulse(family, u)
+    return y / np.exp(-0.5) if family == "dog" else y  # -u e^(-u^2/2) peaks at e^(-1/2)
+
+
+def _check_family(family: str) -> None:
+    if family not in FWHM_PER_SIGMA:
+        raise ConfigError(f"pulse train: unknown family {family!r} (gauss, dog or ricker)")
 
 
 def render_train(rate_hz: float, width_ms: float, family: str = "dog", alternate: bool = True,
@@ -68,8 +70,7 @@ def render_train(rate_hz: float, width_ms: float, family: str = "dog", alternate
                  fs: float = 10000.0, band: tuple[float, float] | None = (50.0, 600.0), order: int = 4,
                  lead_s: float = 0.3, jitter: float = 0.15, amp_sd: float = 0.3, warm_s: float = 0.0) -> PulseTrain:
     """A train of ``rate_hz`` pulses a second (see the module docstring)."""
-    if family not in FWHM_PER_SIGMA:
-        unit_pulse(family, np.zeros(1))  # raises the one message
+    _check_family(family)
     if not (rate_hz > 0 and width_ms > 0 and snr > 0 and seconds > lead_s + 0.2):
         raise ConfigError("pulse train: rate, width and snr must be positive, seconds > lead + 0.2 s")
     rng = np.random.default_rng(seed)
@@ -183,23 +184,25 @@ def render_strokes(film, speed: float, fingers: int = 1, spacing: float = 20.0, 
     return Strokes(fs, samples, t, fin, x, y, st)
 
 
-def score_events(train: PulseTrain, index: np.ndarray, fit_sum: np.ndarray, fit_split: np.ndarray,
-                 tol_ms: float = 1.5) -> dict[str, float]:
+def score_events(train: PulseTrain, events, tol_ms: float = 1.5) -> dict[str, float]:
     """Recall, precision, amplitude RMS error (relative, after one gain) and
-    split RMS error of events (peak ``index``, fitted sum, fitted split) against
-    the truth, matched one to one in time order after removing the median lag
-    (an event is reported at the filtered pulse's peak, not its raw centre)."""
+    split RMS error of a detector's ``events`` (SpikeEvent: peak index, fitted
+    amplitudes) against the truth, matched one to one in time order after
+    removing the median lag (an event is reported at the filtered pulse's peak,
+    not its raw centre)."""
+    index = np.array([e.index for e in events], dtype=float)
+    fit_sum = np.array([sum(e.fit) for e in events])
+    fit_split = np.array([np.asarray(e.fit) / sum(e.fit) for e in events]).reshape(-1, 4)
     keep = train.t >= train.start
     truth = train.t[keep] * train.rate
     amplitude, splits = train.amplitude[keep], train.split[keep]
-    got = np.asarray(index, dtype=float)
-    late = got >= train.start * train.rate - tol_ms * 1e-3 * train.rate
-    got, fit_sum, fit_split = got[late], np.asarray(fit_sum)[late], np.asarray(fit_split).reshape(-1, 4)[late]
+    late = index >= train.start * train.rate - tol_ms * 1e-3 * train.rate
+    got, fit_sum, fit_split = index[late], fit_sum[late], fit_split[late]
     out = {"recall": 0.0, "precision": 0.0, "amp_rms": float("nan"), "split_rms": float("nan"), "events": int(got.size)}
     if got.size == 0 or truth.size == 0:
         return out
     order_ = np.argsort(got, kind="stable")
-    got, fit_sum, fit_split = got[order_], np.asarray(fit_sum)[order_], np.asarray(fit_split)[order_]
+    got, fit_sum, fit_split = got[order_], fit_sum[order_], fit_split[order_]
     lag = float(np.median([got[np.abs(got - x).argmin()] - x for x in truth]))
     tol = tol_ms * 1e-3 * train.rate
     used = np.zeros(got.size, bool)
