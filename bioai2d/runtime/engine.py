@@ -146,6 +146,7 @@ class Runtime:
         #: after every restart, so the run ends with that one message instead
         #: (the daemon keeps its restart policy: a hot reload can fix the config)
         self.stop_on_config_error = stop_on_config_error
+        self.fatal: ConfigError | None = None  # what ended the run so (wait() raises it)
         self.nodes: dict[str, Node] = {}
         self.edges: list[Edge] = []
         self.gate = asyncio.Event()
@@ -456,14 +457,6 @@ class Runtime:
 
     async def _recover(self, node: Node, exc: BaseException) -> None:
         """Report a failure, wait out the backoff, replace the stage by a fresh one."""
-        if self.stop_on_config_error and isinstance(exc, ConfigError):
-            # every other task ends now; this one ends with the error, which
-            # wait() raises once all are done (run() then stops the sinks)
-            me = asyncio.current_task()
-            for n in self.nodes.values():
-                if n.task is not None and n.task is not me and not n.task.done():
-                    n.task.cancel()
-            raise ConfigError(f"{node.name}: {exc}") from exc
         self._failed(node, exc)
         await self._restart(node)
 
@@ -475,7 +468,13 @@ class Runtime:
         where = str(exc) if isinstance(exc, Bioai2dError) else f"{type(exc).__name__}: {exc}"
         log.debug("stage %s failed", node.name, exc_info=exc)
         if self.stop_on_config_error and isinstance(exc, ConfigError):
-            return  # it comes back in the node's own task, which ends the run with it (_recover)
+            # every task ends now (this one at its next await); wait() raises the
+            # error once all are done, and run() then stops the sinks as usual
+            self.fatal = ConfigError(f"{node.name}: {exc}")
+            for n in self.nodes.values():
+                if n.task is not None and not n.task.done():
+                    n.task.cancel()
+            return
         self.report(node.name, "error", error=where, restart_in=delay, errors=node.stats.errors)
 
     async def _restart(self, node: Node) -> None:
@@ -675,6 +674,8 @@ class Runtime:
             if all(t.done() for t in tasks):
                 break
             await asyncio.wait(tasks, return_when=asyncio.ALL_COMPLETED)
+        if self.fatal is not None:
+            raise self.fatal
         for n in self.nodes.values():
             if n.task is not None and n.task.done() and not n.task.cancelled() and n.task.exception():
                 raise n.task.exception()  # type: ignore[misc]
