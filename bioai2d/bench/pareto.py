@@ -84,6 +84,17 @@ def touchpad_detector(rate: float, **over):
     return DetectorConfig.from_ms(rate, **kw)
 
 
+def touchpad_train_detector(rate: float):
+    """The touchpad scene's detector settings switched to ``method: train``, as the stage maps them."""
+    from bioai2d_plugins.spikes import SpikeDetector as SpikeStage
+
+    from ..config import load_config
+    from ..stage import StageContext
+
+    p = load_config(CONFIGS / "touchpad.yaml").nodes["spikes"].params.model_copy(update={"method": "train"})
+    return SpikeStage(p, StageContext(node="spikes"))._config(rate)
+
+
 def detect(y: np.ndarray, cfg, block: int) -> np.ndarray:
     from ..dsp.spikes import SpikeDetector
 
@@ -167,9 +178,9 @@ def _train_events(method: str, x: np.ndarray, rate: float, block: int) -> tuple[
     import time
 
     from ..dsp.spikes import SpikeDetector
-    from ..dsp.trains import TrainConfig, TrainDetector
+    from ..dsp.trains import TrainDetector
 
-    det = (TrainDetector(TrainConfig.from_ms(rate, floor=2e-5), 4) if method == "train"
+    det = (TrainDetector(touchpad_train_detector(rate), 4) if method == "train"
            else SpikeDetector(touchpad_detector(rate), 4))
     t0 = time.perf_counter()
     ev = []
