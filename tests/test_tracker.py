@@ -423,3 +423,25 @@ def test_the_stage_messages_are_the_constructors():
 
     with pytest.raises(FrozenInstanceError):
         a.x = 2.0  # still frozen
+
+
+@pytest.mark.parametrize("start_jump, clean", [(8.0, True), (1e9, False)])
+def test_two_fingers_starting_together_start_two_tracks_not_one_between_them(start_jump, clean):
+    # two fingers 15 mm apart stroke +y at 60 mm/s, their hairs (2 mm) out of step: the
+    # first pulse of the second finger comes 20 ms after the first finger's first pulse.
+    # A one-touch track has no velocity yet; without start_jump (1e9) its prior takes that
+    # pulse, and the track between the fingers swallows both: no clean track comes out
+    tr = Tracker(TrackerConfig(start_jump=start_jump))
+    rate, cov = 10000.0, (0.25, 0.0, 0.25)
+    touches = []
+    for k in range(12):
+        for f, (x0, t0) in enumerate(((50.0, 0.0), (65.0, 0.02))):
+            t = t0 + k * 2.0 / 60.0
+            touches.append((t, f, x0, 30.0 + 60.0 * t))
+    ids: dict[int, set[int]] = {}
+    for t, f, x, y in sorted(touches):
+        ups, _ = tr.update(int(round(t * rate)), rate, x, y, cov)
+        for u in ups:
+            ids.setdefault(u.id, set()).add(f)
+    two_clean = sorted(map(sorted, ids.values())) == [[0], [1]]  # two tracks, one finger each
+    assert two_clean == clean, ids
