@@ -236,9 +236,9 @@ class Classified(Message):
 
     ``index`` is the episode's end (when the verdict could be made); ``start``
     its first sample. ``probs`` pairs every label with its probability (they
-    sum to 1); ``label`` is the most probable. ``joint`` is the most probable
-    of the gesture x emotion labels (e.g. ``"stroke/positive"``) and
-    ``joint_prob`` its probability. ``windows``: how many 1 s windows of evidence the
+    sum to 1); ``label`` is the most probable. ``joint`` is the pair of the
+    gesture and the emotion verdicts (e.g. ``"stroke/positive"``; the same on both
+    events, never contradicting their labels) and ``joint_prob`` its probability. ``windows``: how many 1 s windows of evidence the
     verdict combines (the episode's and those of the earlier episodes of the same ongoing
     gesture; 0 = not stated).
     """

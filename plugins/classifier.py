@@ -22,7 +22,8 @@ A thin adapter over the kernels of :mod:`bioai2d.classify`:
 Every window of an episode yields one ``gesture`` and one ``emotion`` verdict
 on the episode so far, in its context (same ``start``: the agent pairs them,
 and asks again only if a later window changes the emotion), with the marginal
-probabilities, the joint label (``stroke/positive``) of the 24-way output and
+probabilities, the joint label (``stroke/positive``: the pair of the two verdicts, so it never
+contradicts them) with its probability in the 24-way output, and
 the number of windows of evidence behind it (``windows``).
 
 Input: ``samples``, the bandpassed blocks (``filter.filtered``). The model
@@ -193,13 +194,16 @@ class Classifier(Transform):
     def _messages(self, w: Window, p: np.ndarray, n: int) -> list[tuple[str, Message]]:
         m = self.model
         pg, pe = marginals(p, len(m.gestures), len(m.emotions))
-        j = int(p.argmax())
+        # the joint label is the pair of the two verdicts (not the 24-way argmax, which can name
+        # another emotion than the emotion event itself), its probability that pair's
+        g, e = int(pg.argmax()), int(pe.argmax())
+        j = g * len(m.emotions) + e
         joint, jp = m.joint_labels[j], float(p[j])
         common = dict(index=w.end, rate=w.rate, start=w.episode, joint=joint, joint_prob=jp, windows=n)
-        g = Gesture(label=m.gestures[int(pg.argmax())], probs=tuple(zip(m.gestures, map(float, pg))), **common)
-        e = Emotion(label=m.emotions[int(pe.argmax())], probs=tuple(zip(m.emotions, map(float, pe))), **common)
+        gm = Gesture(label=m.gestures[g], probs=tuple(zip(m.gestures, map(float, pg))), **common)
+        em = Emotion(label=m.emotions[e], probs=tuple(zip(m.emotions, map(float, pe))), **common)
         self.counters["verdicts"] += 1
-        return [("gesture", g), ("emotion", e)]
+        return [("gesture", gm), ("emotion", em)]
 
     def metrics(self) -> dict[str, float]:
         c = self.counters

@@ -44,6 +44,7 @@ from .labels import (
     combine,
     in_context,
     marginals,
+    predicted_joint,
 )
 
 #: The levels, in the table's order; HEADLINE is the one the targets are judged on.
@@ -75,10 +76,20 @@ class Scores:
 
 
 def scores(joint_probs: np.ndarray, g_true: np.ndarray, e_true: np.ndarray) -> Scores:
+    """Accuracy of the gesture verdicts, the emotion verdicts and of both at once ("joint": the
+    gesture and the emotion right), each verdict its marginal's most probable label."""
     pg, pe = marginals(joint_probs)
-    j_pred = joint_probs.argmax(-1)
-    return Scores(float((pg.argmax(-1) == g_true).mean()), float((pe.argmax(-1) == e_true).mean()),
-                  float((j_pred == g_true * len(EMOTIONS) + e_true).mean()), int(len(g_true)))
+    g_ok, e_ok = pg.argmax(-1) == g_true, pe.argmax(-1) == e_true
+    if not len(g_true):
+        return Scores(float("nan"), float("nan"), float("nan"), 0)
+    return Scores(float(g_ok.mean()), float(e_ok.mean()), float((g_ok & e_ok).mean()), int(len(g_true)))
+
+
+def confusion(probs: np.ndarray, g_true: np.ndarray, e_true: np.ndarray) -> np.ndarray:
+    """(24, 24) counts, rows the true joint label, columns the verdicts' (gesture, emotion) pair."""
+    cm = np.zeros((len(JOINT), len(JOINT)), np.int64)
+    np.add.at(cm, (g_true * len(EMOTIONS) + e_true, predicted_joint(probs)), 1)
+    return cm
 
 
 def grouped(ws: WindowSet, P: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -190,9 +201,7 @@ def evaluate(model, ws: WindowSet, name: str = "", sweep: tuple[float, ...] = CO
         P[i] = model.predict(X[i:i + 1])[0]
         inf_dt[i] = time.perf_counter() - t0
     levels, data = level_scores(ws, P)
-    Ph, gh, eh = data[HEADLINE]
-    cm = np.zeros((len(JOINT), len(JOINT)), np.int64)
-    np.add.at(cm, (gh * len(EMOTIONS) + eh, Ph.argmax(-1)), 1)
+    cm = confusion(*data[HEADLINE])
     ep_key, _ = keys(ws)
     last = last_of_episode(ws, ep_key)
     sw = {c: scores(context_verdicts(ws, P, c)[0][last], ws.gesture[last], ws.emotion[last]) for c in sweep}

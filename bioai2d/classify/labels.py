@@ -2,9 +2,9 @@
 
 The models have one 24-way softmax over the joint labels ``gesture/emotion``
 (index ``g * 3 + e``); the gesture and emotion probabilities are its
-marginals. So the three verdicts can never contradict each other (the joint
-label is always the pair of the two most probable... or close: see
-:func:`marginals`), and one head is trained instead of three.
+marginals, and the joint verdict is the pair of the gesture and the emotion verdicts
+(:func:`predicted_joint`), so the three never contradict each other and one head
+is trained instead of three.
 """
 
 from __future__ import annotations
@@ -24,6 +24,14 @@ def marginals(joint: np.ndarray, n_gestures: int = len(GESTURES), n_emotions: in
     """(P(gesture), P(emotion)) from joint probabilities of shape (..., G * E)."""
     p = np.asarray(joint).reshape(*np.shape(joint)[:-1], n_gestures, n_emotions)
     return p.sum(axis=-1), p.sum(axis=-2)
+
+
+def predicted_joint(joint: np.ndarray, n_gestures: int = len(GESTURES), n_emotions: int = len(EMOTIONS)) -> np.ndarray:
+    """The joint label index ``g * E + e`` of the gesture and the emotion verdicts (each its
+    marginal's most probable), so that "joint right" means both right. Not the 24-way argmax:
+    that can name another gesture or emotion than the marginals do (about 3 % of verdicts)."""
+    pg, pe = marginals(joint, n_gestures, n_emotions)
+    return pg.argmax(-1) * n_emotions + pe.argmax(-1)
 
 
 class VerdictAccumulator:

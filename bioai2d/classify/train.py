@@ -29,6 +29,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import UserError
+from .labels import predicted_joint
 
 ARCHS = ("resnet", "cnn_lstm", "tcn")
 TORCH_HINT = ("PyTorch is needed to train models: install the CPU build with `pip install torch==2.13.0` "
@@ -164,14 +165,14 @@ def fit(model, X: np.ndarray, y: np.ndarray, epochs: int = 12, batch: int = 64, 
             opt.step()
             sched.step()
             tot += loss.item() * len(b)
-            right += int((out.argmax(1) == yb).sum())
+            right += int((predicted_joint(torch.softmax(out.detach(), 1).numpy()) == yb.numpy()).sum())
         rec = {"epoch": ep + 1, "loss": tot / (steps * batch), "train_acc": right / (steps * batch),
                "seconds": time.perf_counter() - t0}
         if X_val is not None and y_val is not None and len(y_val):
             p = predict(model, X_val)
-            rec["val_acc"] = float((p.argmax(1) == y_val).mean())
+            rec["val_acc"] = float((predicted_joint(p) == y_val).mean())
         hist["epochs"].append(rec)
-        log("  epoch %d/%d: loss %.3f, train joint acc %.3f%s (%.0f s)" % (
+        log("  epoch %d/%d: loss %.3f, train joint acc (both right) %.3f%s (%.0f s)" % (
             ep + 1, epochs, rec["loss"], rec["train_acc"],
             f", held-out joint acc {rec['val_acc']:.3f}" if "val_acc" in rec else "", rec["seconds"]))
     hist["seconds"] = time.perf_counter() - t0
