@@ -7,7 +7,9 @@ samples live in sidecar files beside ``REC.csv``, all optional:
 =========================  ================================================
 ``REC.truth.csv``          pulses: ``t,x,y,force`` (s, mm, mm, N)
 ``REC.gestures.csv``       gestures: ``t_start,t_end,gesture,emotion,participant``
-``REC.labels.csv``         labels: ``t_start,t_end,text``
+``REC.labels.csv``         labels: ``t_start,t_end,text``; or, when its header has
+                           ``gesture`` and ``emotion`` (a classifier labels file,
+                           docs/classifier.md), gestures as above
 ``REC.annotations.jsonl``  any other annotation: ``{"kind": ..., fields...}`` per line
 ``REC.events.jsonl``       daemon events, one JSON object per line (as ``jsonl`` writes them)
 =========================  ================================================
@@ -40,6 +42,9 @@ PROFILE_COMMENT = "bioai2d-profile:"
 
 #: sidecar suffix -> annotation kind, for the CSV sidecars.
 CSV_SIDECARS: dict[str, str] = {".truth.csv": "pulse", ".gestures.csv": "gesture", ".labels.csv": "label"}
+#: Columns a sidecar may leave out, with the value they take (a classifier labels file's
+#: participant is optional: the training then names the person after the recording).
+OPTIONAL_COLUMNS: dict[str, dict[str, Any]] = {"gesture": {"participant": ""}}
 ANNOTATIONS_SIDECAR = ".annotations.jsonl"
 EVENTS_SIDECAR = ".events.jsonl"
 
@@ -103,14 +108,15 @@ def read_sidecar_csv(path: Path, kind: str) -> list[fmt.Annotation]:
         cells = [c.strip() for c in s.split(",")]
         if header is None:
             header = [c.strip('"') for c in cells]
-            missing = [c for c in need if c not in header]
+            optional = OPTIONAL_COLUMNS.get(kind, {})
+            missing = [c for c in need if c not in header and c not in optional]
             if missing:
                 raise InputError.at(path, no, f"header lacks the column(s) {', '.join(missing)} "
                                               f"(expected {','.join(need)})")
             continue
         if len(cells) != len(header):
             raise InputError.at(path, no, f"row has {len(cells)} field(s), the header {len(header)}")
-        row: dict[str, Any] = {}
+        row: dict[str, Any] = {c: v for c, v in OPTIONAL_COLUMNS.get(kind, {}).items() if c not in header}
         for name, cell in zip(header, cells):
             row[name] = _value(cell) if name not in ("gesture", "emotion", "participant", "text") else cell
         try:
@@ -121,6 +127,21 @@ def read_sidecar_csv(path: Path, kind: str) -> list[fmt.Annotation]:
     if header is None:
         raise InputError.at(path, 0, f"empty: expected a header {','.join(need)}")
     return out
+
+
+def sidecar_kind(path: Path, kind: str) -> str:
+    """``REC.labels.csv`` is this format's text labels, but also the name people give a classifier
+    labels file (``t_start,t_end,gesture,emotion[,participant]``): one whose header has ``gesture``
+    and ``emotion`` holds gestures."""
+    if kind != "label":
+        return kind
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            first = next((ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")), "")
+    except (OSError, UnicodeDecodeError):
+        return kind  # read_sidecar_csv says what is wrong with the file
+    cols = {c.strip().strip('"') for c in first.split(",")}
+    return "gesture" if {"gesture", "emotion"} <= cols else kind
 
 
 def write_sidecar_csv(path: Path, kind: str, items: list[fmt.Annotation]) -> None:
@@ -186,10 +207,17 @@ def load_csv(path: str | Path) -> Bundle:
                 raise InputError.at(path, no, "the profile comment is not a JSON object")
             continue
         anns.append(fmt.Annotation("comment", 0.0, {"text": text}))
+    read: dict[str, Path] = {}
     for suffix, kind in CSV_SIDECARS.items():
         p = sidecar(path, suffix)
-        if p.exists():
-            anns.extend(read_sidecar_csv(p, kind))
+        if not p.exists():
+            continue
+        kind = sidecar_kind(p, kind)
+        if kind in read:
+            raise InputError.at(p, 0, f"holds {kind} labels, and so does {read[kind].name}: a recording has "
+                                      f"one set of them; remove or rename one of the two")
+        read[kind] = p
+        anns.extend(read_sidecar_csv(p, kind))
     p = sidecar(path, ANNOTATIONS_SIDECAR)
     if p.exists():
         for no, obj in enumerate(_read_jsonl(p), 1):
