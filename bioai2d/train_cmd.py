@@ -2,16 +2,20 @@
 
     bioai2d train --out MODEL.onnx [--model resnet|cnn_lstm|tcn] [--variant V] [--scales N] [--cols N]
                   [--train-participants N] [--test-participants N] [--duration S]      # simulated data
-                  [--recording REC [--labels L.csv]]... [--holdout NAME]...            # your recordings
+                  [--recording REC [--labels L.csv]]... [--holdout NAME|time|none]...  # your recordings
     bioai2d train --suite DIR ...      # every row of the eval table (docs/classifier.md)
     bioai2d train --ensemble A.onnx B.onnx ... --out MODEL.onnx   # average trained models
 
 Data: by default synthetic participants from the simulator (training and
 held-out people from different population seeds); with ``--recording``
-(repeatable; each with an optional ``--labels`` file, else its
-``REC.gestures.csv`` sidecar or its native gesture annotations) your own
-labelled recordings, with the participants named by ``--holdout`` kept out
-of training for the reported accuracy (else the last recording).
+(repeatable; each with its own ``--labels`` file right after it, else its
+``REC.gestures.csv`` or ``REC.labels.csv`` sidecar or its native gesture
+annotations) your own labelled recordings, with what ``--holdout`` names kept
+out of training for the reported accuracy (bioai2d.classify.split: people or
+recording stems, ``time`` for the last part of every labelled span, ``none``).
+
+``--seed`` repeats a run: the same command gives a byte-identical model file
+(the run time goes to the ``MODEL.json`` beside it only).
 
 Windows are cached (``--cache``, default ``.bioai2d-cache/``) so that the
 suite simulates each population once. torch is imported only when training
@@ -26,6 +30,7 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from .errors import UserError
 
@@ -49,14 +54,85 @@ SUITE: dict[str, tuple[str, dict]] = {
 }
 
 
+class DefaultsFormatter(argparse.HelpFormatter):
+    """``--help`` with each option's default, where it has one worth saying."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        h = action.help or ""
+        d = action.default
+        if d is None or d is False or d is argparse.SUPPRESS or d == [] or "%(default)" in h or not action.option_strings:
+            return h
+        return f"{h} (default: %(default)s)" if h else "default: %(default)s"
+
+
+class _Recording(argparse.Action):
+    """``--recording REC``: a new (recording, labels) pair, its labels to come (or None)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, [*getattr(namespace, self.dest), (values, None)])
+
+
+class _Labels(argparse.Action):
+    """``--labels CSV``: the labels of the ``--recording`` just before it, and of no other."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        pairs = list(getattr(namespace, "recordings"))
+        if not pairs:
+            parser.error(f"--labels {values}: give it after the --recording it labels")
+        rec, lab = pairs[-1]
+        if lab is not None:
+            parser.error(f"--labels {values}: --recording {rec} already has --labels {lab} "
+                         f"(one labels file per recording, right after it)")
+        pairs[-1] = (rec, values)
+        setattr(namespace, "recordings", pairs)
+
+
+def add_recording_arguments(g) -> None:
+    """``--recording REC [--labels CSV]``, repeated: stored as ``args.recordings``, (REC, CSV or None) pairs."""
+    g.add_argument("--recording", dest="recordings", action=_Recording, default=[], metavar="REC",
+                   help="a labelled recording (.csv or .mcap); repeat for more")
+    g.add_argument("--labels", action=_Labels, metavar="CSV",
+                   help="labels of the --recording just before it (t_start,t_end,gesture,emotion[,participant]); "
+                        "without it, REC.gestures.csv or REC.labels.csv beside the recording, or a native "
+                        "recording's gesture annotations")
+
+
+def recording_pairs(args) -> list[tuple[Path, Path | None]]:
+    return [(Path(r), Path(lab) if lab is not None else None) for r, lab in args.recordings]
+
+
+def add_recipe_arguments(p) -> None:
+    """How a network is trained: shared by ``train`` and ``eval --cv``."""
+    p.add_argument("--model", default="resnet", choices=["resnet", "cnn_lstm", "tcn"], help="network")
+    p.add_argument("--variant", default="cwt_freq_force", choices=["cwt", "cwt_freq", "cwt_force", "cwt_freq_force"],
+                   help="image input (Supp. Fig. 23a)")
+    p.add_argument("--scales", type=int, default=32, help="CWT scales (image rows)")
+    p.add_argument("--cols", type=int, default=64, help="image columns per window")
+    p.add_argument("--timing", action="store_true",
+                   help="add the timing strips to the image (the pause before the episode, the time into it)")
+    p.add_argument("--epochs", type=int, default=14, help="passes over the training windows")
+    p.add_argument("--batch", type=int, default=64, help="windows per step")
+    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (one-cycle)")
+    p.add_argument("--seed", type=int, default=0, help="initial weights and sampling: the same seed, the same model file")
+
+
+def feature_config(args):
+    from .classify.features import FeatureConfig
+
+    kind = "image" if args.model == "resnet" else "waveform"
+    return FeatureConfig(kind=kind, variant=args.variant, scales=args.scales, cols=args.cols,
+                         timing=args.timing and kind == "image")
+
+
 def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("data")
-    g.add_argument("--recording", action="append", default=[], metavar="REC",
-                   help="a labelled recording (.csv or .mcap); repeat for more")
-    g.add_argument("--labels", action="append", default=[], metavar="CSV",
-                   help="labels for the preceding --recording (t_start,t_end,gesture,emotion[,participant])")
+    add_recording_arguments(g)
     g.add_argument("--holdout", action="append", default=[], metavar="NAME",
-                   help="participant (or recording stem) held out of training; default: the last recording")
+                   help="kept out of training, to measure the model on: a participant or a recording's file stem "
+                        "(repeatable), 'time' (the last part of every labelled span) or 'none' (train on "
+                        "everything); default: the last recording's people, else the last recording, else time")
+    g.add_argument("--holdout-fraction", type=float, default=0.25, metavar="F",
+                   help="with --holdout time: the fraction of each labelled span held out")
     g.add_argument("--train-participants", type=int, default=32, metavar="N", help="simulated training participants")
     g.add_argument("--test-participants", type=int, default=10, metavar="N", help="simulated held-out participants")
     g.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of each of the 24 labels per participant")
@@ -67,20 +143,11 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = DefaultsFormatter
     out = p.add_mutually_exclusive_group(required=True)
     out.add_argument("--out", metavar="MODEL.onnx", help="the model file to write")
     out.add_argument("--suite", metavar="DIR", help="train every row of the eval table into DIR")
-    p.add_argument("--model", default="resnet", choices=["resnet", "cnn_lstm", "tcn"])
-    p.add_argument("--variant", default="cwt_freq_force", choices=["cwt", "cwt_freq", "cwt_force", "cwt_freq_force"],
-                   help="image input (Supp. Fig. 23a)")
-    p.add_argument("--scales", type=int, default=32, help="CWT scales (image rows)")
-    p.add_argument("--cols", type=int, default=64, help="image columns per window")
-    p.add_argument("--timing", action="store_true",
-                   help="add the timing strips to the image (the pause before the episode, the time into it)")
-    p.add_argument("--epochs", type=int, default=14)
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--lr", type=float, default=3e-3)
-    p.add_argument("--seed", type=int, default=0)
+    add_recipe_arguments(p)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--ensemble", nargs="+", metavar="MODEL",
                    help="train nothing: write --out as the average of these trained models "
@@ -89,24 +156,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_data(args, config, log):
-    """(train, held-out) WindowSets, from recordings or the simulator."""
-    from .classify import dataset
+    """(train, held-out, what was held out: a dict for the metadata) WindowSets, from recordings or the simulator."""
+    from .classify import dataset, split
 
-    if args.recording:
-        if len(args.labels) > len(args.recording):
-            raise UserError("more --labels than --recording")
-        labels = [Path(x) for x in args.labels] + [None] * (len(args.recording) - len(args.labels))
-        pairs = [(Path(r), lab) for r, lab in zip(args.recording, labels)]
-        ws = dataset.from_recordings(pairs, config)
-        hold = set(args.holdout) or {ws.participants[-1]}
-        unknown = hold - set(ws.participants)
-        if unknown:
-            raise UserError(f"--holdout {', '.join(sorted(unknown))}: no such participant "
-                            f"(there are {', '.join(ws.participants)})")
-        test = dataset.np.isin(dataset.np.array(ws.participants)[ws.group], list(hold))
-        if test.all():
-            raise UserError("every participant is held out: nothing is left to train on")
-        return ws.subset(~test), ws.subset(test)
+    if args.recordings:
+        h = split.parse(args.holdout, args.holdout_fraction)
+        train, test, h = split.split(dataset.from_recordings(recording_pairs(args), config), h)
+        log(h.describe())
+        return train, test, h.to_dict()
+    if args.holdout:
+        raise UserError("--holdout is for --recording data (the simulated held-out people are --test-population)")
     cache = Path(args.cache) if args.cache else None
     for n, what in ((args.train_participants, "--train-participants"), (args.test_participants, "--test-participants")):
         if n < 1:
@@ -117,10 +176,15 @@ def load_data(args, config, log):
                            cache, args.workers, log)
     te = dataset.simulated(dataset.SimSpec(args.test_population, args.test_participants, args.duration), config,
                            cache, args.workers, log)
-    return tr, te
+    return tr, te, {"by": "population", "population": args.test_population}
 
 
-def train_one(arch: str, fc, train, test, config, args, out: Path, log) -> dict:
+def people(ws) -> str:
+    n = len(ws.participants)
+    return f"{n} {'person' if n == 1 else 'people'}"
+
+
+def train_one(arch: str, fc, train, test, config, args, out: Path, log, holdout: dict[str, Any] | None = None) -> dict:
     import numpy as np
 
     from .classify import train as T
@@ -133,16 +197,18 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log) -> dict:
     shape = fc.input_shape(n)
     log(f"{out.name}: {arch} on {fc.kind} {fc.variant if fc.kind == 'image' else ''}"
         f"{'+timing' if fc.timing else ''} {shape}, "
-        f"{len(train)} training windows ({len(train.participants)} people), {len(test)} held out "
-        f"({len(test.participants)} people)")
+        f"{len(train)} training windows ({people(train)}), {len(test)} held out ({people(test)})")
     Xtr, _ = featurize(train, fc, config.window_s)
     Xte, _ = featurize(test, fc, config.window_s)
-    net = T.build(arch, shape)
-    hist = T.fit(net, Xtr, train.joint, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
-                 threads=args.threads, log=log, X_val=Xte, y_val=test.joint)
+    net, hist = T.train_net(arch, Xtr, train.joint, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
+                            threads=args.threads, log=log, X_val=Xte, y_val=test.joint)
     P = T.predict(net, Xte)
-    s = scores(P, test.gesture, test.emotion)
-    log(f"  held-out windows: gesture {100 * s.gesture:.2f} %, emotion {100 * s.emotion:.2f} %, joint {100 * s.joint:.2f} %")
+    acc = None
+    if len(test):
+        s = scores(P, test.gesture, test.emotion)
+        acc = {"gesture": s.gesture, "emotion": s.emotion, "joint": s.joint}
+        log(f"  held-out windows: gesture {100 * s.gesture:.2f} %, emotion {100 * s.emotion:.2f} %, "
+            f"joint (both right) {100 * s.joint:.2f} %")
     meta = {
         "format": FORMAT, "version": 1, "model": arch, "params": T.n_params(net),
         "labels": {"gestures": list(GESTURES), "emotions": list(EMOTIONS)},
@@ -150,23 +216,25 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log) -> dict:
         "window": n, "input_shape": list(shape), "detector": DETECTOR,
         "training": {
             "command": "bioai2d train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["train"] else "",
-            "data": ("simulated" if not args.recording else "recordings"),
-            "population": None if args.recording else args.train_population,
-            "heldout_population": None if args.recording else args.test_population,
+            "data": ("simulated" if not args.recordings else "recordings"),
+            "population": None if args.recordings else args.train_population,
+            "heldout_population": None if args.recordings else args.test_population,
+            "holdout": holdout,
             "train_windows": len(train), "train_participants": len(train.participants),
             "heldout_windows": len(test), "heldout_participants": len(test.participants),
-            "epochs": args.epochs, "seconds": round(hist["seconds"], 1), "seed": args.seed,
-            "heldout_window_accuracy": {"gesture": s.gesture, "emotion": s.emotion, "joint": s.joint},
+            "epochs": args.epochs, "seed": args.seed,
+            "heldout_window_accuracy": acc,
         },
     }
     out.parent.mkdir(parents=True, exist_ok=True)
+    # the run time is not in the model file: the same command must give the same bytes
     T.export_onnx(net, shape, out, meta)
     # the ONNX graph must compute what torch computed (the suite's own check; tests do it too)
     from .classify.model import load_model
 
     m = load_model(out)
     diff = float(np.abs(m.predict(Xte[:256]) - P[:256]).max()) if len(Xte) else 0.0
-    meta["training"]["onnx_max_abs_diff"] = diff
+    meta["training"].update(onnx_max_abs_diff=diff, seconds=round(hist["seconds"], 1))
     out.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     log(f"  wrote {out} ({out.stat().st_size / 1024:.0f} KB; ONNX vs torch max |dp| {diff:.2e}) in {hist['seconds']:.0f} s")
     return meta
@@ -192,16 +260,13 @@ def run(args: argparse.Namespace) -> int:
 
     config = EpisodeConfig()
     t0 = time.perf_counter()
-    train, test = load_data(args, config, log)
+    train, test, holdout = load_data(args, config, log)
     log(f"data: {len(train)} training and {len(test)} held-out windows in {time.perf_counter() - t0:.0f} s")
     if args.suite:
         out_dir = Path(args.suite)
         for name, (arch, kw) in SUITE.items():
             fc = FeatureConfig(**{"scales": args.scales, "cols": args.cols, **kw})
-            train_one(arch, fc, train, test, config, args, out_dir / f"{name}.onnx", log)
+            train_one(arch, fc, train, test, config, args, out_dir / f"{name}.onnx", log, holdout)
         return 0
-    kind = "image" if args.model == "resnet" else "waveform"
-    fc = FeatureConfig(kind=kind, variant=args.variant, scales=args.scales, cols=args.cols,
-                       timing=args.timing and kind == "image")
-    train_one(args.model, fc, train, test, config, args, Path(args.out), log)
+    train_one(args.model, feature_config(args), train, test, config, args, Path(args.out), log, holdout)
     return 0

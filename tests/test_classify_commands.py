@@ -78,7 +78,7 @@ def test_each_window_knows_the_previous_episodes_end(recording):
 @pytest.mark.parametrize("text, msg", [
     ("t_start,t_end,gesture\n0,1,stroke\n", "lacks emotion"),
     ("t_start,t_end,gesture,emotion\n2,1,stroke,positive\n", "t_start < t_end"),
-    ("t_start,t_end,gesture,emotion\nx,1,stroke,positive\n", "must be numbers"),
+    ("t_start,t_end,gesture,emotion\nx,1,stroke,positive\n", "is not a number"),
     ("", "empty labels file"),
 ])
 def test_bad_labels_files(tmp_path, text, msg):
@@ -91,7 +91,7 @@ def test_bad_labels_files(tmp_path, text, msg):
 def test_unknown_label_names_the_line(recording, tmp_path):
     p = tmp_path / "l.csv"
     p.write_text("t_start,t_end,gesture,emotion\n1,5,stroke,positive\n7.5,11.5,hug,negative\n")
-    with pytest.raises(InputError, match=r"l.csv:3: unknown label hug/negative"):
+    with pytest.raises(InputError, match=r"l.csv:3: gesture 'hug' is not one of"):
         from_recordings([(recording, p)], EpisodeConfig())
 
 

@@ -67,10 +67,14 @@ class WindowSet:
     factor: int
     episodes: dict[str, Any] = field(default_factory=dict)
     prev_last: np.ndarray | None = None  # (N,) the previous episode's last spike (-1: none); see Window
+    recording: np.ndarray | None = None  # (N,) recording number (into `recordings`): hold-out by file stem
+    recordings: list[str] | None = None
 
     def __post_init__(self) -> None:
         if self.prev_last is None:  # a cache written before the field existed
             self.prev_last = previous_episode_ends(self)
+        if self.recording is None:  # a cache written before the field existed: one session per person
+            self.recording, self.recordings = self.group.copy(), list(self.participants)
 
     def __len__(self) -> int:
         return int(self.signal.shape[0])
@@ -87,7 +91,8 @@ class WindowSet:
 
     def save(self, path: Path) -> None:
         arrays = {k: v for k, v in vars(self).items() if isinstance(v, np.ndarray)}
-        meta = {"participants": self.participants, "rate": self.rate, "factor": self.factor, "episodes": self.episodes}
+        meta = {"participants": self.participants, "recordings": self.recordings, "rate": self.rate,
+                "factor": self.factor, "episodes": self.episodes}
         # atomically: an interrupted run must not leave a half cache that later runs trust
         with replaced_atomically(Path(path)) as tmp, open(tmp, "wb") as f:
             np.savez_compressed(f, meta=json.dumps(meta), **arrays)
@@ -105,18 +110,20 @@ class WindowSet:
         if not parts:
             raise UserError("no labelled windows: the recordings held no gesture with spikes inside a labelled span")
         names: list[str] = []
+        recs: list[str] = []
         out: dict[str, list] = {k: [] for k in ("signal", "spike_count", "spikes", "touches", "start", "end",
                                                  "episode", "k", "gesture", "emotion", "group", "span",
-                                                 "prev_last")}
+                                                 "prev_last", "recording")}
         soff, toff, span0 = [0], [0], 0
         for p in parts:
             if p.rate != parts[0].rate or p.signal.shape[1] != parts[0].signal.shape[1]:
                 raise UserError("recordings of different sample rates or window lengths cannot be pooled")
-            remap = np.array([_index(names, n) for n in p.participants], dtype=np.int64)
+            remap = {"group": np.array([_index(names, n) for n in p.participants], dtype=np.int64),
+                     "recording": np.array([_index(recs, n) for n in p.recordings], dtype=np.int64)}
             for k in out:
                 v = getattr(p, k)
-                if k == "group":
-                    v = remap[v] if v.size else v
+                if k in remap:
+                    v = remap[k][v] if v.size else v
                 elif k == "span":
                     v = v + span0
                 out[k].append(v)
@@ -126,12 +133,17 @@ class WindowSet:
         cat = {k: np.concatenate(v) for k, v in out.items()}
         cat["touches"] = cat["touches"].reshape(-1, 2)
         return cls(**cat, soff=np.array(soff, dtype=np.int64), toff=np.array(toff, dtype=np.int64),
-                   participants=names, rate=parts[0].rate, factor=parts[0].factor, episodes=parts[0].episodes)
+                   participants=names, recordings=recs, rate=parts[0].rate, factor=parts[0].factor,
+                   episodes=parts[0].episodes)
 
     def subset(self, mask: np.ndarray) -> "WindowSet":
+        """The windows of ``mask``, naming only the participants and recordings they hold (so
+        ``len(sub.participants)`` is the number of people in the subset, not in the whole set)."""
         idx = np.flatnonzero(mask)
         sp = [self.window_spikes(i) for i in idx]
         to = [self.window_touches(i) for i in idx]
+        group, participants = _compact(self.group[idx], self.participants)
+        recording, recordings = _compact(self.recording[idx], self.recordings)
         return WindowSet(
             signal=self.signal[idx], spike_count=self.spike_count[idx],
             spikes=np.concatenate(sp) if sp else np.zeros(0, np.int64),
@@ -139,8 +151,9 @@ class WindowSet:
             touches=(np.concatenate(to) if to else np.zeros((0, 2))).reshape(-1, 2),
             toff=np.concatenate([[0], np.cumsum([len(t) for t in to])]).astype(np.int64),
             start=self.start[idx], end=self.end[idx], episode=self.episode[idx], k=self.k[idx],
-            gesture=self.gesture[idx], emotion=self.emotion[idx], group=self.group[idx], span=self.span[idx],
-            prev_last=self.prev_last[idx], participants=self.participants, rate=self.rate, factor=self.factor, episodes=self.episodes)
+            gesture=self.gesture[idx], emotion=self.emotion[idx], group=group, span=self.span[idx],
+            prev_last=self.prev_last[idx], participants=participants, rate=self.rate, factor=self.factor,
+            episodes=self.episodes, recording=recording, recordings=recordings)
 
 
 def previous_episode_ends(ws: "WindowSet") -> np.ndarray:
@@ -160,6 +173,14 @@ def previous_episode_ends(ws: "WindowSet") -> np.ndarray:
         prev = {e: (last[eps[j - 1]] if j else -1) for j, e in enumerate(eps)}
         out[idx] = [prev.get(int(ws.episode[i]), -1) for i in idx]
     return out
+
+
+def _compact(index: np.ndarray, names: list[str]) -> tuple[np.ndarray, list[str]]:
+    """``index`` renumbered over the names it uses (in their original order), and those names."""
+    used = np.unique(index)
+    remap = np.zeros(len(names), np.int64)
+    remap[used] = np.arange(len(used))
+    return remap[index], [names[i] for i in used]
 
 
 def _index(names: list[str], n: str) -> int:
@@ -189,15 +210,16 @@ def windows(samples: np.ndarray, rate: float, config: EpisodeConfig, detector: d
 
 def windows_from_signal(samples: np.ndarray, rate: float, labels: list[dict[str, Any]], config: EpisodeConfig,
                         participant_default: str = "user", detector: dict | None = None, profile=None,
-                        source: str = "") -> WindowSet:
-    """Labelled windows of one recording; ``labels``: rows with t_start, t_end, gesture, emotion[, participant]."""
+                        source: str = "", recording: str = "") -> WindowSet:
+    """Labelled windows of one recording; ``labels``: rows with t_start, t_end, gesture, emotion[, participant]
+    (a user's rows are checked first by :func:`check_spans`); ``recording``: its name (default: the
+    participant default, e.g. the file stem)."""
     wins = windows(samples, rate, config, detector, profile)
     spans = []
-    for j, row in enumerate(labels):
+    for row in labels:
         g, e = str(row["gesture"]), str(row["emotion"])
         if g not in GESTURES or e not in EMOTIONS:
-            raise InputError.at(source, j + 2, f"unknown label {g}/{e}: gestures are {', '.join(GESTURES)}; "
-                                               f"emotions {', '.join(EMOTIONS)}")
+            raise InputError.at(source, int(row.get("line", 0)), f"unknown label {g}/{e}")
         spans.append((int(math.floor(float(row["t_start"]) * rate)), int(math.ceil(float(row["t_end"]) * rate)),
                       GESTURES.index(g), EMOTIONS.index(e), str(row.get("participant") or participant_default)))
     starts = np.array([s[0] for s in spans], dtype=np.int64)
@@ -227,7 +249,8 @@ def windows_from_signal(samples: np.ndarray, rate: float, labels: list[dict[str,
         group=np.array([_index(names, spans[j][4]) for _, j in keep], dtype=np.int64),
         span=np.array([j for _, j in keep], dtype=np.int64),
         prev_last=np.array([w.prev_last for w, _ in keep], dtype=np.int64),
-        participants=names, rate=float(rate), factor=int(factor), episodes=config.to_dict())
+        participants=names, rate=float(rate), factor=int(factor), episodes=config.to_dict(),
+        recording=np.zeros(len(keep), np.int64), recordings=[recording or participant_default])
 
 
 # ---------------------------------------------------------------- simulator
@@ -276,7 +299,7 @@ def _simulate_one(args) -> WindowSet:
     res = simulate(default_profile(), sc)
     name = f"pop{spec.population}/{res.gestures[0]['participant']}" if res.gestures else f"pop{spec.population}/{k}"
     rows = [dict(g, participant=name) for g in res.gesture_rows()]
-    return windows_from_signal(res.samples, res.rate, rows, config, source=sc.name)
+    return windows_from_signal(res.samples, res.rate, rows, config, source=sc.name, recording=name)
 
 
 def _cache_path(cache: Path, spec: SimSpec, config: EpisodeConfig) -> Path:
@@ -331,69 +354,149 @@ def simulated(spec: SimSpec, config: EpisodeConfig, cache: Path | None = None, w
 
 # ---------------------------------------------------------------- recordings
 
+#: A labels file's columns; ``participant`` is optional (default: the recording's file stem).
+LABEL_COLUMNS = ("t_start", "t_end", "gesture", "emotion")
+LABELS_HEADER = "t_start,t_end,gesture,emotion[,participant]"
+#: The sidecars a recording's labels may sit in, tried in this order (``REC.labels.csv`` is also
+#: the CSV interchange's sidecar name: bioai2d.recording.interchange reads one in this format as gestures).
+LABEL_SIDECARS = (".gestures.csv", ".labels.csv")
+
 
 def read_labels(path: Path) -> list[dict[str, Any]]:
     """A labels CSV: header t_start,t_end,gesture,emotion[,participant]; '#' lines are comments.
 
-    Times are on the recording's own time axis (the CSV's ``t`` column), in seconds."""
+    Times are on the recording's own time axis (the CSV's ``t`` column), in seconds. Each row keeps
+    its ``line`` in the file; :func:`check_spans` validates them all (file, line and column named)."""
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError.at(path, 0, f"cannot read labels: {exc.strerror or exc}") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
-        raise InputError.at(path, 0, "empty labels file (need a header t_start,t_end,gesture,emotion)")
-    rows = list(csv.DictReader(lines))
-    need = {"t_start", "t_end", "gesture", "emotion"}
-    missing = need - set(rows[0].keys() if rows else csv.reader([lines[0]]).__next__())
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError.at(path, 0, f"cannot read labels: {getattr(exc, 'strerror', None) or exc}") from None
+    numbered = [(no, ln) for no, ln in enumerate(text.splitlines(), 1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    if not numbered:
+        raise InputError.at(path, 0, f"empty labels file (need a header {LABELS_HEADER})")
+    head_no, head = numbered[0]
+    columns = [c.strip().strip('"') for c in next(csv.reader([head]))]
+    missing = [c for c in LABEL_COLUMNS if c not in columns]
     if missing:
-        raise InputError.at(path, 1, f"labels header lacks {', '.join(sorted(missing))} "
-                                     f"(need t_start,t_end,gesture,emotion[,participant])")
+        raise InputError.at(path, head_no, f"labels header lacks {', '.join(missing)} (need {LABELS_HEADER})")
     out = []
-    for j, r in enumerate(rows, 2):
-        try:
-            t0, t1 = float(r["t_start"]), float(r["t_end"])
-        except (TypeError, ValueError):
-            raise InputError.at(path, j, "t_start and t_end must be numbers (seconds)") from None
-        if not (math.isfinite(t0) and math.isfinite(t1) and t1 > t0 >= 0):
-            raise InputError.at(path, j, f"need 0 <= t_start < t_end, got {t0}, {t1}")
-        out.append({"t_start": t0, "t_end": t1, "gesture": (r["gesture"] or "").strip(),
-                    "emotion": (r["emotion"] or "").strip(), "participant": (r.get("participant") or "").strip()})
-    out.sort(key=lambda r: r["t_start"])
+    for no, ln in numbered[1:]:
+        cells = next(csv.reader([ln]))
+        if len(cells) < len(columns):
+            raise InputError.at(path, no, f"row has {len(cells)} field(s), the header {len(columns)}")
+        r = {c: v.strip() for c, v in zip(columns, cells)}
+        for name in ("t_start", "t_end"):
+            try:
+                r[name] = float(r[name])
+            except ValueError:
+                raise InputError.at(path, no, f"{name} {r[name]!r} is not a number (seconds)") from None
+        out.append({"t_start": r["t_start"], "t_end": r["t_end"], "gesture": r["gesture"], "emotion": r["emotion"],
+                    "participant": r.get("participant", ""), "line": no})
+    return check_spans(out, path)
+
+
+def _at(source: Path | str, row: dict[str, Any], message: str) -> InputError:
+    """An error at a labels row: its file line, or (a native recording's annotations) its number."""
+    if row.get("line"):
+        return InputError.at(source, int(row["line"]), message)
+    return InputError.at(source, 0, f"gesture annotation {row.get('n', '?')}: {message}")
+
+
+def check_spans(rows: list[dict[str, Any]], source: Path | str, duration: float | None = None,
+                gap_s: float | None = None) -> list[dict[str, Any]]:
+    """The rows sorted by time, or the first problem as an InputError naming the file, line and column:
+    an unknown gesture or emotion, a reversed, empty or negative span, a span past the recording's
+    end (``duration``, s), spans that overlap, a participant left blank among named rows, or two
+    people's spans closer than ``gap_s`` (one touch episode would hold both)."""
+    for r in rows:
+        t0, t1 = r["t_start"], r["t_end"]
+        if not (math.isfinite(t0) and math.isfinite(t1)):
+            raise _at(source, r, f"t_start and t_end must be finite, got {t0}, {t1}")
+        if t0 < 0:
+            raise _at(source, r, f"t_start {t0:g} is before the recording starts (need 0 <= t_start < t_end)")
+        if t1 <= t0:
+            raise _at(source, r, f"t_end {t1:g} is not after t_start {t0:g} (need 0 <= t_start < t_end)")
+        if duration is not None and t1 > duration:
+            raise _at(source, r, f"t_end {t1:g} is past the recording's end ({duration:g} s)")
+        if r["gesture"] not in GESTURES:
+            raise _at(source, r, f"gesture {r['gesture']!r} is not one of {', '.join(GESTURES)}")
+        if r["emotion"] not in EMOTIONS:
+            raise _at(source, r, f"emotion {r['emotion']!r} is not one of {', '.join(EMOTIONS)}")
+    named = [r for r in rows if r.get("participant")]
+    if named and len(named) < len(rows):
+        blank = next(r for r in rows if not r.get("participant"))
+        raise _at(source, blank, f"participant is blank, but other rows name one ({named[0]['participant']!r}): "
+                                 f"fill it in, or leave the column blank throughout (the file stem)")
+    out = sorted(rows, key=lambda r: (r["t_start"], r["t_end"]))
+    for a, b in zip(out, out[1:]):
+        if b["t_start"] < a["t_end"]:
+            where = f"line {a['line']}" if a.get("line") else f"annotation {a.get('n', '?')}"
+            raise _at(source, b, f"t_start {b['t_start']:g} overlaps the span of {where} "
+                                 f"({a['t_start']:g}-{a['t_end']:g} s): spans must not overlap")
+        if gap_s is not None and a.get("participant") != b.get("participant") and b["t_start"] - a["t_end"] < gap_s:
+            raise _at(source, b, f"participant changes from {a.get('participant')!r} to {b.get('participant')!r} "
+                                 f"{b['t_start'] - a['t_end']:g} s after the previous span: leave at least the "
+                                 f"episode gap ({gap_s:g} s), else one touch episode would hold both people")
     return out
 
 
+def _annotation_rows(recording: Path) -> list[dict[str, Any]]:
+    """A native recording's gesture annotations as label rows (numbered, for error messages)."""
+    from ..recording import open_recording
+
+    rec = open_recording(recording)
+    try:
+        rows = rec.gestures
+    finally:
+        rec.close()
+    return [{"t_start": float(r["t_start"]), "t_end": float(r["t_end"]), "gesture": str(r.get("gesture", "")),
+             "emotion": str(r.get("emotion", "")), "participant": str(r.get("participant") or ""), "n": k}
+            for k, r in enumerate(rows, 1)]
+
+
 def labels_for(recording: Path, labels: Path | None) -> tuple[list[dict[str, Any]], str]:
-    """The labels of a recording: the given file, else its ``REC.gestures.csv`` sidecar, else
-    (native recordings) its gesture annotations."""
+    """The labels of a recording: the given file, else its ``REC.gestures.csv`` sidecar, else a
+    ``REC.labels.csv`` in the labels format, else (native recordings) its gesture annotations."""
     if labels is not None:
         return read_labels(labels), str(labels)
-    side = recording.with_name(recording.stem + ".gestures.csv")
-    if side.exists():
-        return read_labels(side), str(side)
-    if recording.suffix.lower() == ".mcap":
-        from ..recording import open_recording
+    from ..recording.interchange import CSV_SIDECARS, sidecar_kind
 
-        rec = open_recording(recording)
-        try:
-            rows = rec.gestures
-        finally:
-            rec.close()
+    for suffix in LABEL_SIDECARS:
+        side = recording.with_name(recording.stem + suffix)
+        if side.exists() and sidecar_kind(side, CSV_SIDECARS[suffix]) == "gesture":
+            return read_labels(side), str(side)
+    if recording.suffix.lower() == ".mcap" and recording.exists():
+        rows = _annotation_rows(recording)
         if rows:
-            return sorted(rows, key=lambda r: float(r["t_start"])), str(recording)
-    raise InputError.at(recording, 0, "no labels: give --labels FILE (CSV t_start,t_end,gesture,emotion[,participant]) "
-                                      "or put REC.gestures.csv beside the recording")
+            return check_spans(rows, recording), str(recording)
+    raise InputError.at(recording, 0, f"no labels for this recording: give --labels FILE after its --recording "
+                                      f"(CSV {LABELS_HEADER}) or put REC.gestures.csv beside it")
+
+
+def recording_windows(rec_path: Path, lab_path: Path | None, config: EpisodeConfig) -> WindowSet:
+    """One labelled recording's windows, its labels checked against it first (nothing is cut from a
+    recording whose labels are wrong)."""
+    from ..recording import read_recording
+
+    rec_path = Path(rec_path)
+    rows, src = labels_for(rec_path, lab_path)
+    rec = read_recording(rec_path)
+    t0 = float(getattr(rec, "t0", 0.0) or 0.0)
+    n = int(np.asarray(rec.data).shape[0])
+    # labels are on the recording's own time axis; one sample of slack for a t_end written as its last t + step
+    rows = [dict(r, t_start=r["t_start"] - t0, t_end=r["t_end"] - t0) for r in rows]
+    rows = check_spans(rows, src, duration=n / float(rec.rate) + 1.0 / float(rec.rate), gap_s=config.gap_s)
+    return windows_from_signal(np.asarray(rec.data, dtype=np.float64), float(rec.rate), rows, config,
+                               participant_default=rec_path.stem, source=src, recording=rec_path.stem)
 
 
 def from_recordings(pairs: Iterable[tuple[Path, Path | None]], config: EpisodeConfig) -> WindowSet:
-    from ..recording import read_recording
-
-    parts = []
-    for rec_path, lab_path in pairs:
-        rec = read_recording(rec_path)
-        rows, src = labels_for(Path(rec_path), lab_path)
-        t0 = float(getattr(rec, "t0", 0.0) or 0.0)
-        rows = [dict(r, t_start=float(r["t_start"]) - t0, t_end=float(r["t_end"]) - t0) for r in rows]
-        parts.append(windows_from_signal(np.asarray(rec.data, dtype=np.float64), float(rec.rate), rows, config,
-                                         participant_default=Path(rec_path).stem, source=src))
-    return WindowSet.concat(parts)
+    """(recording, labels or None) pairs -> one WindowSet (participant: the labels' column, else the stem)."""
+    pairs = list(pairs)
+    stems = [Path(r).stem for r, _ in pairs]
+    dup = next((s for s in stems if stems.count(s) > 1), None)
+    if dup is not None:
+        # the stem names a recording (for --holdout and the default participant): two of them would merge
+        raise UserError(f"two recordings share the file stem {dup!r}: rename one")
+    return WindowSet.concat([recording_windows(Path(r), lab, config) for r, lab in pairs])

@@ -49,8 +49,10 @@ def require_torch():
     return torch
 
 
-def build(arch: str, input_shape: tuple[int, ...], n_out: int = 24):
+def build(arch: str, input_shape: tuple[int, ...], n_out: int = 24, seed: int = 0):
+    """A fresh network, its initial weights drawn from ``seed`` (so that ``--seed`` repeats a run)."""
     torch = require_torch()
+    torch.manual_seed(seed)
     nn = torch.nn
 
     class Block(nn.Module):
@@ -178,6 +180,16 @@ def fit(model, X: np.ndarray, y: np.ndarray, epochs: int = 12, batch: int = 64, 
     hist["seconds"] = time.perf_counter() - t0
     model.eval()
     return hist
+
+
+def train_net(arch: str, X: np.ndarray, y: np.ndarray, *, epochs: int, batch: int, lr: float, seed: int,
+              threads: int, log: Callable[[str], None] = lambda s: None, X_val: np.ndarray | None = None,
+              y_val: np.ndarray | None = None):
+    """A network of ``arch`` built from ``seed`` and fitted to (X, y): (network, history)."""
+    net = build(arch, tuple(X.shape[1:]), seed=seed)
+    hist = fit(net, X, y, epochs=epochs, batch=batch, lr=lr, seed=seed, threads=threads, log=log,
+               X_val=X_val, y_val=y_val)
+    return net, hist
 
 
 def predict(model, X: np.ndarray, batch: int = 512) -> np.ndarray:
