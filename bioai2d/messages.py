@@ -54,12 +54,16 @@ class SampleBlock(Message):
     """A block of samples: ``data`` is (n, channels) float64 volts, ``data[0]`` at ``index``.
 
     ``gap_before`` counts samples known to be missing just before this block
-    (a serial gap); the index already jumps over them.
+    (a serial gap); the index already jumps over them. ``railed``, if not
+    None, is an (n, channels) bool mask of the raw samples that sat at the
+    ADC's rail (set by the bandpass stage, which sees the raw samples; it is
+    None when none did, so a clean stream carries nothing).
     """
 
     topic: ClassVar[str] = "samples"
     data: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     gap_before: int = 0
+    railed: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -88,7 +92,10 @@ class Spike(Message):
     ``pulse_snr`` = |sum of amplitudes| / RMS of ``channel_noise``, the SNR that
     sets the position accuracy; ``misfit`` the matched filter's reduced chi^2
     (below ~1 for one pulse, far above for pulses of two places overlapping in
-    time). The last four are empty/0 when unknown.
+    time). The last four are empty/0 when unknown. ``railed`` lists the
+    channels (0-3) whose raw samples sat at the ADC's rail around the pulse:
+    their amplitudes are clipped (the locator treats them as saturated); the
+    event carries ``railed`` only when it is not empty.
     """
 
     topic: ClassVar[str] = "spike"
@@ -99,9 +106,10 @@ class Spike(Message):
     channel_noise: tuple[float, ...] = ()
     pulse_snr: float = 0.0
     misfit: float = 0.0
+    railed: tuple[int, ...] = ()
 
     def payload(self) -> dict[str, Any]:
-        return {
+        out = {
             "amplitudes": [_finite(a) for a in self.amplitudes],
             "snr": _finite(self.snr),
             "peak": [_finite(a) for a in self.peak],
@@ -109,6 +117,9 @@ class Spike(Message):
             "pulse_snr": _finite(self.pulse_snr),
             "misfit": _finite(self.misfit),
         }
+        if self.railed:
+            out["railed"] = list(self.railed)
+        return out
 
 
 @dataclass(frozen=True, slots=True)

@@ -202,7 +202,7 @@ class Locator(Transform):
         peak = msg.peak
         misfit = msg.misfit
         est = self.kernel.locate_one(msg.amplitudes, sigma, peak if len(peak) == 4 else None,
-                                     misfit if math.isfinite(misfit) else 0.0)
+                                     misfit if math.isfinite(misfit) else 0.0, msg.railed)
         counters = self.counters
         counters[REASONS[est.reason]] += 1
         if est.reason != OK:

@@ -13,17 +13,22 @@ values at the peak (``peak``, the seed's way), with their noise and the
 pulse's SNR; with no touch it emits nothing, which
 is what keeps everything downstream idle. A serial gap (an index jump) is
 handled by index: the missing samples count as quiet, and the noise windows
-stay aligned to absolute indices.
+stay aligned to absolute indices. A spike within ``RAIL_MS`` of raw samples
+the bandpass stage found at the ADC's rail (``SampleBlock.railed``) lists
+those channels in ``railed`` (counted in ``railed``): its amplitudes there
+are clipped.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 from pydantic import Field, field_validator
 
+from bioai2d.dsp.rails import RailRuns
 from bioai2d.dsp.spikes import DetectorConfig, DetectorState, SpikeDetector as _Kernel, SpikeEvent
 from bioai2d.dsp.trains import TrainConfig, TrainDetector, TrainState
 from bioai2d.errors import InputError
@@ -38,6 +43,17 @@ class DetectorHandover:
     rate: float
     config: DetectorConfig | TrainConfig
     state: DetectorState | TrainState
+    rails: RailRuns | None = None
+    railed: int = 0
+
+
+#: A pulse is railed on a channel whose raw samples sat at the rail this close
+#: to its peak (ms): a clipped pulse's rail lies on its raw top, which the
+#: band-pass delays by a ms or two, and the widest pulses last 3 ms.
+RAIL_MS = 5.0
+#: Railed stretches are kept this long behind the newest block (s): longer
+#: than either method holds a pulse back before emitting it.
+RAIL_KEEP_S = 1.0
 
 
 def _peak_snr(e: SpikeEvent) -> float:
@@ -128,6 +144,8 @@ class SpikeDetector(Transform):
         super().__init__(params, ctx)
         self._rate: float | None = None
         self._kernel: _Kernel | None = None
+        self._rails = RailRuns()
+        self.railed = 0  # spikes emitted with railed channels
         #: activity gating (the runtime sets it from ``runtime.gate``): the
         #: kernel estimates noise correlations only when a pulse needs them
         self.gating = True
@@ -152,19 +170,27 @@ class SpikeDetector(Transform):
             fit_post_ms=p.fit_post_ms,
         )
 
+    def _railed(self, index: int) -> tuple[int, ...]:
+        if not self._rails.runs:
+            return ()
+        w = int(round(RAIL_MS * 1e-3 * self._rate))
+        ch = self._rails.channels(index - w, index + w + 1)
+        self.railed += bool(ch)
+        return ch
+
     def _spikes(self, events: list[SpikeEvent]) -> Emitted:
         rate = self._rate
         if self.params.amplitudes == "fit":
             return [
                 ("spike", Spike(index=e.index, rate=rate, amplitudes=e.fit or e.amplitudes, snr=e.snr,
                                 noise=e.noise, peak=e.amplitudes, channel_noise=e.fit_noise or e.channel_noise,
-                                pulse_snr=e.pulse_snr, misfit=e.misfit))
+                                pulse_snr=e.pulse_snr, misfit=e.misfit, railed=self._railed(e.index)))
                 for e in events
             ]
         return [
             ("spike", Spike(index=e.index, rate=rate, amplitudes=e.amplitudes, snr=e.snr, noise=e.noise,
                             peak=e.amplitudes, channel_noise=e.channel_noise,
-                            pulse_snr=_peak_snr(e)))
+                            pulse_snr=_peak_snr(e), railed=self._railed(e.index)))
             for e in events
         ]
 
@@ -183,7 +209,11 @@ class SpikeDetector(Transform):
             raise InputError(
                 f"{self.ctx.node}: sample rate changed from {self._rate:g} to {msg.rate:g} Hz mid-stream"
             )
-        return self._spikes(self._kernel.step(msg.index, msg.data))
+        if msg.railed is not None:
+            self._rails.add(msg.index, msg.railed)
+        out = self._spikes(self._kernel.step(msg.index, msg.data))
+        self._rails.forget(msg.index - int(RAIL_KEEP_S * self._rate))
+        return out
 
     def flush(self) -> Emitted:
         if self._kernel is None:
@@ -194,7 +224,8 @@ class SpikeDetector(Transform):
     def state(self) -> Any:
         if self._kernel is None:
             return None
-        return DetectorHandover(self._rate, self._kernel.config, self._kernel.state.copy())
+        return DetectorHandover(self._rate, self._kernel.config, self._kernel.state.copy(),
+                                RailRuns(deque(self._rails.runs, maxlen=self._rails.runs.maxlen)), self.railed)
 
     def restore(self, state: Any) -> None:
         """Continue a predecessor's stream: same params give identical events.
@@ -210,6 +241,9 @@ class SpikeDetector(Transform):
         if isinstance(state.state, type(kernel.state)):
             kernel.adopt(state.state)  # a new method starts afresh (its own noise warm-up)
         self._kernel = kernel
+        if state.rails is not None:
+            self._rails = RailRuns(deque(state.rails.runs, maxlen=state.rails.runs.maxlen))
+        self.railed = state.railed
 
     def _new_kernel(self, config: DetectorConfig | TrainConfig, channels: int) -> _Kernel | TrainDetector:
         if isinstance(config, TrainConfig):
@@ -218,10 +252,11 @@ class SpikeDetector(Transform):
 
     @property
     def counters(self) -> dict[str, int]:
-        """Health counters: input values treated as 0, pulses rejected, spikes emitted
+        """Health counters: input values treated as 0, pulses rejected, spikes emitted,
+        spikes with railed (clipped) channels
         (train: also hops that hit max_pulses, ``overflow``; noise windows of a train
         that never paused, ``stuck``; and of mostly mains hum, ``hum``)."""
-        out = {"non_finite": 0, "rejected": 0, "emitted": 0}
+        out = {"non_finite": 0, "rejected": 0, "emitted": 0, "railed": self.railed}
         if self.params.method == "train":
             out.update(overflow=0, stuck=0, hum=0)
         if self._kernel is None:

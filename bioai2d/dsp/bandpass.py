@@ -272,3 +272,17 @@ class BandpassFilter:
             y[f:, k : k + 1], st.zi[:, :, k : k + 1] = sosfilt_blocks(self.sos, x[f:, k : k + 1], zi[:, :, None])
             st.started[k] = True
         return y
+
+
+def railed(x: np.ndarray, low: float, high: float, tol: float) -> np.ndarray | None:
+    """The raw samples at an ADC's rail: within ``tol`` of its ``low`` or ``high`` end
+    (or beyond); None when there are none (the usual case costs two reductions).
+
+    Clipping is seen here, on the raw samples, because the band-pass turns a
+    railed flat top into a plausible-looking pulse: after it no stage could
+    tell a clipped pulse from a smaller one."""
+    lo, hi = low + tol, high - tol
+    if not (x.size and (x.min() <= lo or x.max() >= hi)):
+        return None
+    return (x <= lo) | (x >= hi)
+

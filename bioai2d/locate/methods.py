@@ -395,7 +395,7 @@ class TouchLocator:
             self.table = _table(model, table)
 
     # -------------------------------------------------------------- screening
-    def _screen(self, a, sigma, peak):
+    def _screen(self, a, sigma, peak, railed=None):
         a = np.asarray(a, dtype=np.float64)
         if a.shape[-1:] != (4,):
             raise ConfigError(f"locator: amplitudes must have 4 channels, got shape {a.shape}")
@@ -422,6 +422,8 @@ class TouchLocator:
                 p = np.asarray(peak, dtype=np.float64)
                 if p.shape == a.shape:
                     sat_ch |= np.where(np.isfinite(p), np.abs(p), 0.0) >= self.saturation
+        if railed is not None:  # the detector's word: the raw samples sat at the ADC's rail
+            sat_ch = sat_ch | np.broadcast_to(np.asarray(railed, dtype=bool), a.shape)
         n_sat = sat_ch.sum(axis=-1)
         saturated = n_sat > 0
         if self.method in FITTED:
@@ -436,10 +438,11 @@ class TouchLocator:
         return b, sig0, s, sign, reason, sat_ch
 
     # -------------------------------------------------------------- methods
-    def locate(self, amplitudes, sigma, peak=None) -> Located:
+    def locate(self, amplitudes, sigma, peak=None, railed=None) -> Located:
         """Locate pulses: ``amplitudes`` ``(..., 4)`` V, ``sigma`` their noise (broadcast),
-        ``peak`` the peak-sample values (for the saturation test; optional)."""
-        b, sig, s, sign, reason, sat_ch = self._screen(amplitudes, sigma, peak)
+        ``peak`` the peak-sample values (for the saturation test; optional),
+        ``railed`` a bool mask (broadcast) of channels known to be clipped."""
+        b, sig, s, sign, reason, sat_ch = self._screen(amplitudes, sigma, peak, railed)
         ok = reason == OK
         shape = reason.shape
         b = b.reshape(-1, 4)
@@ -485,12 +488,20 @@ class TouchLocator:
             amplitude=(out["amp"] * sgn).reshape(shape), reason=reason,
             flags=np.where(reason == OK, flags.reshape(shape), 0), chi2=out["chi2"].reshape(shape))
 
-    def locate_one(self, amplitudes, sigma, peak=None, misfit: float = 0.0) -> Estimate:
+    def locate_one(self, amplitudes, sigma, peak=None, misfit: float = 0.0, railed: tuple[int, ...] = ()) -> Estimate:
         """:meth:`locate` for one pulse, in plain Python floats (numpy's per-call
         overhead, ~0.2 ms for this many small operations, would dominate). The same
         model and arithmetic as the vectorised path, to round-off (tested).
-        ``misfit``: the detector's (flags ``overlap`` above ``misfit_max``)."""
-        est = _one(self, amplitudes, sigma, peak)
+        ``misfit``: the detector's (flags ``overlap`` above ``misfit_max``);
+        ``railed``: the channels the detector found clipped (saturated here)."""
+        if railed:  # rare: the vectorised path, with those channels saturated
+            mask = np.zeros(4, dtype=bool)
+            mask[[k for k in railed if 0 <= k < 4]] = True
+            p = None if peak is None or len(peak) != 4 else np.array([peak], dtype=np.float64)
+            est = self.locate(np.array([amplitudes], dtype=np.float64),
+                              np.broadcast_to(np.asarray(sigma, dtype=np.float64), (1, 4)), p, mask).one(0)
+        else:
+            est = _one(self, amplitudes, sigma, peak)
         if misfit > self.misfit_max and est.reason == OK:
             est = _estimate(est.x, est.y, est.cov, est.amplitude, est.reason, est.flags | OVERLAP, est.chi2)
         return est
