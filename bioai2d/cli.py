@@ -212,7 +212,14 @@ def _plugins(as_json: bool) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args, extra = ap.parse_known_args(argv)
+    if args.cmd == "bench":
+        # `bench` hands everything on to its own parser; argparse's REMAINDER
+        # leaves out a first word that looks like an option (`bench -h`)
+        args.rest = extra + args.rest
+    elif extra:
+        ap.parse_args(argv)  # the usual error for an unknown argument
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 
 from bioai2d import bench
 from bioai2d.bench.common import bar_png, table
@@ -117,3 +118,21 @@ def test_cpu_of_the_real_daemon_with_a_real_client(tmp_path):
     write_recording(rec, r.samples, r.rate)
     got = measure_cpu(scene_path("touchpad"), rec, ["touch"], seconds=0.5, warmup=0.5)
     assert got["cpu_pct"] > 0 and got["rss_mb"] > 50
+
+
+def test_bench_help_and_the_trains_section_alone(capsys):
+    """`bench -h` reaches bench's own parser (argparse's REMAINDER drops a first
+    word that looks like an option), and `pareto --sections trains` runs that
+    section by itself: both methods at every rate, and the overlap table."""
+    from bioai2d.cli import main
+
+    with pytest.raises(SystemExit) as ex:
+        main(["bench", "-h"])
+    assert ex.value.code == 0
+    assert "pareto" in capsys.readouterr().out
+    assert main(["bench", "pareto", "--sections", "trains"]) == 0
+    out = capsys.readouterr().out
+    assert "detector on dense trains" in out and "detector on two fingers out of step" in out
+    assert "strokes on a calibrated pad" not in out and "detector: threshold" not in out
+    rows = [ln.split() for ln in out.splitlines() if ln.startswith(("dog 1 ms alt ", "gauss 3 ms alt "))]
+    assert {(r[-8], r[-7]) for r in rows} >= {(str(rate), m) for rate in (10, 200) for m in ("peaks", "train")}

@@ -27,7 +27,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .common import REPO, SCENES
+from .common import CONFIGS, SCENES
 from .noop import _register_noop, bench_overhead  # noqa: F401  (serialbench uses _register_noop)
 
 #: The issue's targets: (what, limit, unit).
@@ -79,7 +79,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--no-command", action="store_true", help="skip the subprocess (whole-command) runs")
     p.add_argument("--png", default="bench_scenes.png", help="bar chart to write ('' for none)")
     p = sub.add_parser("process", help="one scene's process-mode throughput, x real time")
-    p.add_argument("--config", default=str(REPO / "configs" / "touchpad.yaml"))
+    p.add_argument("--config", default=str(CONFIGS / "touchpad.yaml"))
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--block", type=float, default=0.1)
     p.add_argument("--repeats", type=int, default=3)

@@ -13,7 +13,21 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent.parent
-CONFIGS = REPO / "configs"
+
+
+def _configs() -> Path:
+    """The stock scenes: the clone's configs/, or the same files installed as bioai2d_scenes."""
+    if (REPO / "configs" / "touchpad.yaml").is_file():
+        return REPO / "configs"
+    import importlib.util
+
+    spec = importlib.util.find_spec("bioai2d_scenes")
+    if spec is not None and spec.submodule_search_locations:
+        return Path(list(spec.submodule_search_locations)[0])
+    return REPO / "configs"
+
+
+CONFIGS = _configs()
 #: The stock scenes (4 channels x 10 kHz), by name.
 SCENES = {"touchpad": CONFIGS / "touchpad.yaml", "robot_dog": CONFIGS / "robot_dog.yaml"}
 
