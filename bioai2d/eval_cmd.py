@@ -3,6 +3,7 @@
     bioai2d eval [MODEL.onnx | DIR]... [--png DIR] [--threads N]
                  [--test-participants N] [--test-population SEED] [--duration S]   # simulated people
                  [--recording REC [--labels L.csv]]...                              # or your recordings
+    bioai2d eval --cv --recording REC [--labels L.csv]... [--png DIR] [training flags]  # leave one person out
 
 For each model (default: the packaged one; a directory means every ``*.onnx``
 in it): Supp. Table 4's columns (gesture, emotion, joint accuracy) at the
@@ -19,7 +20,12 @@ the 3 emotions (Supp. Fig. 27c, d), at the headline level.
 :func:`evaluate_paths` does the work and returns the reports;
 ``bioai2d.classify.evaluate.rows(reports)`` turns them into plain data.
 
-Needs no torch: the models run in onnxruntime, as in the daemon. The
+``--cv`` (bioai2d.classify.crossval; needs torch) measures a training recipe
+(``bioai2d train``'s flags) on your own recordings instead of a model: each
+person held out in turn, a network trained on the others, the mean and spread
+over the people per unit, and the 24-label confusion over all folds.
+
+Needs no torch otherwise: the models run in onnxruntime, as in the daemon. The
 held-out people must not be among the model's training people: with the
 simulator's defaults they come from another population seed than ``bioai2d
 train``'s (and the command refuses the training population).
@@ -33,24 +39,33 @@ import sys
 from pathlib import Path
 
 from .errors import UserError
+from .train_cmd import recording_pairs
 
 HELP = "evaluate classifier models on held-out participants: accuracy table, confusion PNGs, run time per window"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from .train_cmd import DefaultsFormatter, add_recipe_arguments, add_recording_arguments
+
+    p.formatter_class = DefaultsFormatter
     p.add_argument("models", nargs="*", metavar="MODEL", help="ONNX model files or directories (default: the packaged model)")
     p.add_argument("--png", metavar="DIR", help="write confusion-matrix PNGs here")
-    p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (run time is per window on these)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="onnxruntime intra-op threads (run time is per window on these); with --cv, torch's")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--markdown", action="store_true", help="print the table as Markdown only")
     g = p.add_argument_group("data")
-    g.add_argument("--recording", action="append", default=[], metavar="REC", help="a labelled recording; repeat for more")
-    g.add_argument("--labels", action="append", default=[], metavar="CSV", help="labels for the preceding --recording")
+    add_recording_arguments(g)
     g.add_argument("--test-participants", type=int, default=10, metavar="N", help="simulated held-out participants")
     g.add_argument("--test-population", type=int, default=2, metavar="SEED", help="their population seed (not the training one)")
     g.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of each label per participant")
     g.add_argument("--cache", default=".bioai2d-cache", metavar="DIR", help="where windows are cached ('' = nowhere)")
     g.add_argument("--workers", type=int, default=2, help="processes simulating participants")
+    cv = p.add_argument_group("leave-one-person-out cross-validation (needs torch)")
+    cv.add_argument("--cv", action="store_true",
+                    help="train on all people of the --recording data but one, score that one, for each in turn "
+                         "(no MODEL: the recipe is the flags below)")
+    add_recipe_arguments(cv)
 
 
 def _model_paths(args) -> list[Path]:
@@ -108,10 +123,56 @@ def evaluate_paths(paths: list[Path], threads: int = 1, test_participants: int =
     return reports
 
 
+def confusion_pngs(d: Path, name: str, cm) -> list[Path]:
+    """The 24-label, gesture and emotion confusion PNGs of ``cm`` (headline level) in ``d``."""
+    from .classify.evaluate import HEADLINE, marginal_confusions
+    from .classify.labels import EMOTIONS, GESTURES, JOINT
+    from .classify.png import confusion_png
+
+    d.mkdir(parents=True, exist_ok=True)
+    cg, ce = marginal_confusions(cm)
+    sub = f"{HEADLINE} level, rows true, columns predicted, % of row"
+    return [confusion_png(d / f"{name}_joint.png", cm, list(JOINT), f"{name}: 24 labels ({sub})"),
+            confusion_png(d / f"{name}_gesture.png", cg, list(GESTURES), f"{name}: gestures"),
+            confusion_png(d / f"{name}_emotion.png", ce, list(EMOTIONS), f"{name}: emotions")]
+
+
+def run_cv(args: argparse.Namespace, log) -> int:
+    """``eval --cv``: leave one person out over the --recording data (bioai2d.classify.crossval)."""
+    from .classify import crossval, dataset
+    from .classify.episodes import EpisodeConfig
+    from .classify.train import require_torch
+    from .train_cmd import feature_config
+
+    if args.models:
+        raise UserError("--cv trains its own models (with the training flags): give no MODEL")
+    if not args.recordings:
+        raise UserError("--cv needs your labelled recordings: --recording REC [--labels CSV] ...")
+    if args.threads < 1:
+        raise UserError("--threads: need at least 1")
+    require_torch()
+    config = EpisodeConfig()
+    ws = dataset.from_recordings(recording_pairs(args), config)
+    recipe = crossval.Recipe(args.model, feature_config(args), args.epochs, args.batch, args.lr, args.seed,
+                             args.threads)
+    res = crossval.cross_validate(ws, recipe, config.window_s, log)
+    n = len(res.folds)
+    print(f"leave-one-person-out cross-validation: {n} people, each held out in turn, {args.model} trained on "
+          f"the other {n - 1} ({args.epochs} epochs, seed {args.seed}); gesture / emotion / joint (both right), %:\n")
+    print(crossval.table(res))
+    print("\nmean ± sd over the held-out people, per unit:\n")
+    print(crossval.summary_table(res))
+    if args.png:
+        for path in confusion_pngs(Path(args.png), "cv", res.confusion):
+            log(f"wrote {path}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(crossval.rows(res), indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from .classify.evaluate import (
         HEADLINE,
-        marginal_confusions,
         per_gesture_table,
         rows,
         seed_table,
@@ -119,29 +180,18 @@ def run(args: argparse.Namespace) -> int:
         table,
         tradeoff,
     )
-    from .classify.labels import EMOTIONS, GESTURES, JOINT
-    from .classify.png import confusion_png
 
     def log(s: str) -> None:
         print(s, file=sys.stderr, flush=True)
 
-    recordings = None
-    if args.recording:
-        if len(args.labels) > len(args.recording):
-            raise UserError("more --labels than --recording")
-        labels = [Path(x) for x in args.labels] + [None] * (len(args.recording) - len(args.labels))
-        recordings = list(zip(map(Path, args.recording), labels))
+    if args.cv:
+        return run_cv(args, log)
+    recordings = recording_pairs(args) or None
     reports = evaluate_paths(_model_paths(args), args.threads, args.test_participants, args.test_population,
                              args.duration, args.cache, args.workers, recordings, log)
     for r in reports:
         if args.png:
-            d = Path(args.png)
-            d.mkdir(parents=True, exist_ok=True)
-            cg, ce = marginal_confusions(r.confusion)
-            sub = f"{HEADLINE} level, rows true, columns predicted, % of row"
-            confusion_png(d / f"{r.name}_joint.png", r.confusion, list(JOINT), f"{r.name}: 24 labels ({sub})")
-            confusion_png(d / f"{r.name}_gesture.png", cg, list(GESTURES), f"{r.name}: gestures")
-            confusion_png(d / f"{r.name}_emotion.png", ce, list(EMOTIONS), f"{r.name}: emotions")
+            confusion_pngs(Path(args.png), r.name, r.confusion)
     n = reports[0].extra.get("participants") if reports else 0
     th = f"{args.threads} thread{'s' if args.threads > 1 else ''}"
     if not args.markdown:

@@ -75,6 +75,11 @@ class Scores:
     n: int
 
 
+def triple(s: Scores, digits: int = 2) -> str:
+    """``gesture / emotion / joint`` in %, as the tables print them."""
+    return f"{100 * s.gesture:.{digits}f} / {100 * s.emotion:.{digits}f} / {100 * s.joint:.{digits}f}"
+
+
 def scores(joint_probs: np.ndarray, g_true: np.ndarray, e_true: np.ndarray) -> Scores:
     """Accuracy of the gesture verdicts, the emotion verdicts and of both at once ("joint": the
     gesture and the emotion right), each verdict its marginal's most probable label."""
@@ -233,11 +238,8 @@ def table(reports: list[Report]) -> str:
             + " | features ms | inference ms | total ms | size KB |")
     out = [head, "|" + "---|" * (len(LEVELS) + 7)]
 
-    def f(s: Scores) -> str:
-        return f"{100 * s.gesture:.2f} / {100 * s.emotion:.2f} / {100 * s.joint:.2f}"
-
     for r in reports:
-        out.append(f"| {r.name} | {r.model} | {r.features} | " + " | ".join(f(r.levels[lvl]) for lvl in LEVELS)
+        out.append(f"| {r.name} | {r.model} | {r.features} | " + " | ".join(triple(r.levels[lvl]) for lvl in LEVELS)
                    + f" | {r.feat_ms:.3f} | {r.infer_ms:.3f} | {r.feat_ms + r.infer_ms:.3f} | {r.size_kb:.0f} |")
     return "\n".join(out)
 
@@ -268,8 +270,7 @@ def sweep_table(reports: list[Report]) -> str:
     out = ["| name | " + " | ".join(f"context {c:g} s" for c in cs) + " |", "|" + "---|" * (len(cs) + 1)]
     for r in reports:
         out.append(f"| {r.name} | " + " | ".join(
-            f"{100 * r.sweep[c].gesture:.1f} / {100 * r.sweep[c].emotion:.1f} / {100 * r.sweep[c].joint:.1f}"
-            if c in r.sweep else "" for c in cs) + " |")
+            triple(r.sweep[c], 1) if c in r.sweep else "" for c in cs) + " |")
     return "\n".join(out)
 
 
