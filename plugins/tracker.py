@@ -45,6 +45,9 @@ class Tracker(Transform):
         start_jump: float = Field(8.0, gt=0, allow_inf_nan=False,
                                   description="a one-touch track's second touch at most this far (mm): "
                                   "one finger's next pulse is the next hair's")
+        mix_margin: float = Field(3.0, ge=0, allow_inf_nan=False,
+                                  description="a touch between two fingers' tracks and farther than this from both "
+                                  "(mm) is their two pulses at one instant, not tracked (0: off)")
         max_tracks: int = Field(16, ge=1, le=256, description="tracks held at once (tentative ones included)")
         swipe_distance: float = Field(30.0, gt=0, allow_inf_nan=False, description="travel that makes a swipe (mm)")
         swipe_ratio: float = Field(2.0, ge=1, allow_inf_nan=False, description="along / across travel for a swipe")
@@ -62,7 +65,8 @@ class Tracker(Transform):
         p = self.params
         self._cfg = TrackerConfig(gate=p.gate, accel=p.accel, gap=p.gap_ms * 1e-3, min_hits=p.min_hits,
                                   max_tracks=p.max_tracks, swipe_distance=p.swipe_distance,
-                                  swipe_ratio=p.swipe_ratio, swipe_speed=p.swipe_speed, start_jump=p.start_jump)
+                                  swipe_ratio=p.swipe_ratio, swipe_speed=p.swipe_speed, start_jump=p.start_jump,
+                                  mix_margin=p.mix_margin)
         self.kernel = _Kernel(self._cfg, RateSpeed.from_profile(ctx.profile),
                               locator=self._stack_locator(p.calibration) if p.stack else None)
         self._rate: float | None = None
@@ -123,7 +127,8 @@ class Tracker(Transform):
     def metrics(self) -> dict[str, float]:
         st = self.kernel.state
         return {"tracks_started": float(st.started), "tracks_confirmed": float(st.confirmed),
-                "tracks_open": float(len(st.tracks)), "touches_ignored": float(self.ignored + st.dropped)}
+                "tracks_open": float(len(st.tracks)), "touches_ignored": float(self.ignored + st.dropped),
+                "touches_between": float(st.mixed)}
 
     def state(self) -> Any:
         return {"rate": self._rate, "kernel": copy.deepcopy(self.kernel.state), "ignored": self.ignored}

@@ -445,3 +445,32 @@ def test_two_fingers_starting_together_start_two_tracks_not_one_between_them(sta
             ids.setdefault(u.id, set()).add(f)
     two_clean = sorted(map(sorted, ids.values())) == [[0], [1]]  # two tracks, one finger each
     assert two_clean == clean, ids
+
+
+@pytest.mark.parametrize("mix_margin", [3.0, 0.0])
+def test_a_touch_between_two_fingers_is_their_two_pulses_at_once_not_a_finger(mix_margin):
+    # two fingers 15 mm apart stroke +y at 60 mm/s; once, their hairs fire at the
+    # same instant, and the one pulse on the sum of their two splits is located
+    # between them (a third of the way across). Taken by the nearer track it drags
+    # that track off its finger (on the bench's strokes, `bench pareto --sections
+    # strokes`, its next touch then often starts a third track); the rule
+    # (mix_margin) leaves it out and counts it
+    tr = Tracker(TrackerConfig(mix_margin=mix_margin))
+    rate, cov = 10000.0, (0.36, 0.0, 0.36)
+    touches = []
+    for k in range(14):
+        for f, (x0, t0) in enumerate(((50.0, 0.0), (65.0, 0.016))):
+            t = t0 + k * 2.0 / 60.0
+            touches.append((t, f, x0, 30.0 + 60.0 * t))
+    t_mix = 5 * 2.0 / 60.0 + 0.004
+    touches.append((t_mix, -1, 50.0 + 5.0, 30.0 + 60.0 * t_mix))
+    ids: dict[int, set[int]] = {}
+    for t, f, x, y in sorted(touches):
+        ups, _ = tr.update(int(round(t * rate)), rate, x, y, cov)
+        for u in ups:
+            ids.setdefault(u.id, set()).add(f)
+    assert sorted(map(sorted, ids.values())) == [[0], [1]]
+    if mix_margin:  # left out and counted: no tentative track from it either
+        assert tr.state.mixed == 1 and tr.state.started == 2
+    else:  # off: outside both gates here, it starts a (tentative) track of its own
+        assert tr.state.mixed == 0 and tr.state.started == 3

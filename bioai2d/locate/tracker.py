@@ -187,6 +187,13 @@ class TrackerConfig:
     swipe_ratio: float = 2.0
     swipe_speed: float = 20.0  # mm/s
     stack_gate: float = 16.0  # chi^2 (3 dof, p ~ 1e-3): a pulse that fits a held stack worse starts it afresh
+    # two fingers' pulses at one instant (see Tracker._between): a touch within
+    # mix_k of its sigma of the segment between two fresh tracks (touched within
+    # mix_fresh s), more than mix_margin mm and mix_k sigmas (of the innovation)
+    # from both, is not tracked (mix_margin 0: off)
+    mix_margin: float = 3.0
+    mix_k: float = 2.5
+    mix_fresh: float = 0.1
 
 
 @dataclass
@@ -251,6 +258,7 @@ class TrackerState:
     started: int = 0
     confirmed: int = 0
     dropped: int = 0  # touches ignored (capacity, bad input)
+    mixed: int = 0  # touches between two tracks (two fingers at one instant), not tracked
 
 
 class Tracker:
@@ -395,6 +403,21 @@ class Tracker:
         """A touch against a track's constant-velocity prediction ``dt`` ahead: its
         cost ``d^2 + ln det S``, or None outside the gate (``d^2 >= gate``). Only
         the prediction's position part is needed (the chosen track's whole one follows)."""
+        inn = self._innovation(t, dt, x, y, R)
+        if inn is None:
+            return None
+        d2, det, n0, n1 = inn
+        if t.n == 1 and n0 * n0 + n1 * n1 > self.config.start_jump ** 2:
+            # a one-touch track has no velocity yet, and its prior (speed0)
+            # would let it take a touch of another finger 15 mm away; but one
+            # finger's next pulse is the next hair's, a pitch or two away
+            return None
+        if not d2 < self.config.gate:
+            return None
+        return d2 + math.log(det)
+
+    def _innovation(self, t: Track, dt: float, x: float, y: float, R):
+        """(d^2, det S, innovation) of a touch against a track's constant-velocity prediction."""
         (a0, a1, a2, a3), (p00, p01, p02, p03, p11, p12, p13, p22, p23, p33) = t.cv
         qd4 = self.config.accel ** 2 * (dt ** 4 / 4)
         s00 = (p00 + dt * p02) + dt * (p02 + dt * p22) + qd4 + R[0]
@@ -404,15 +427,36 @@ class Tracker:
         if not det > 0:
             return None
         n0, n1 = x - (a0 + dt * a2), y - (a1 + dt * a3)
-        if t.n == 1 and n0 * n0 + n1 * n1 > self.config.start_jump ** 2:
-            # a one-touch track has no velocity yet, and its prior (speed0)
-            # would let it take a touch of another finger 15 mm away; but one
-            # finger's next pulse is the next hair's, a pitch or two away
-            return None
-        d2 = (s11 * n0 * n0 - 2.0 * s01 * n0 * n1 + s00 * n1 * n1) / det
-        if not d2 < self.config.gate:
-            return None
-        return d2 + math.log(det)
+        return (s11 * n0 * n0 - 2.0 * s01 * n0 * n1 + s00 * n1 * n1) / det, det, n0, n1
+
+    def _between(self, index: int, rate: float, x: float, y: float, R) -> bool:
+        """Two fingers' pulses at one instant are one pulse on the sum of two
+        splits, located between the fingers: a touch on the segment between two
+        confirmed, fresh tracks' predictions and far from both is that, not a
+        finger (taken by the nearer track it would drag it off its finger)."""
+        cfg = self.config
+        if cfg.mix_margin <= 0:
+            return False
+        far = []  # fresh confirmed tracks' predictions that explain the touch poorly
+        for t in self.state.tracks:
+            dt = max(index - t.last, 0) / rate
+            if t.id and t.n >= cfg.min_hits and dt <= cfg.mix_fresh:
+                inn = self._innovation(t, dt, x, y, R)
+                if inn is None or inn[0] < cfg.mix_k ** 2 or math.hypot(inn[2], inn[3]) <= cfg.mix_margin:
+                    continue  # a touch its own track explains is that finger's
+                far.append((x - inn[2], y - inn[3]))
+        if len(far) < 2:
+            return False
+        tol = cfg.mix_k * math.sqrt(max(R[0], R[2]))
+        for i in range(len(far)):
+            for j in range(i + 1, len(far)):
+                (px, py), (qx, qy) = far[i], far[j]
+                dx, dy = qx - px, qy - py
+                L2 = dx * dx + dy * dy
+                u = ((x - px) * dx + (y - py) * dy) / L2 if L2 > 0 else -1.0
+                if 0.0 < u < 1.0 and math.hypot(x - (px + u * dx), y - (py + u * dy)) <= tol:
+                    return True
+        return False
 
     def _ended(self, t: Track, rate: float) -> TrackUpdate:
         gap = int(math.ceil(self.config.gap * rate))
@@ -541,6 +585,9 @@ class Tracker:
                 alive.append(t)
         st.tracks = alive
         st.last_index = index
+        if self._between(index, rate, x, y, R):
+            st.mixed += 1
+            return updates, swipes
         best, best_cost = None, math.inf
         for t in st.tracks:
             cost = self._gate(t, max(index - t.last, 0) / rate, x, y, R)
