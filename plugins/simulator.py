@@ -18,6 +18,12 @@ sample would have arrived (absolute schedule, no drift); at 0 as fast as the
 graph takes it. Dropped samples with ``fill: gap`` leave the index jumping
 (``gap_before``), as a serial link's would. Hot-swap: ``state()`` is the next
 sample not yet delivered.
+
+Playing a participant: :meth:`SimulatorSource.perform` adds a gesture on cue
+(``bioai2d collect`` calls it for each prompt when the scene's source is the
+simulator, so an enrolment runs end to end without a person). The gesture is
+compiled in a worker thread; the stream waits for it only if it reaches the
+gesture's first sample before that is done.
 """
 
 from __future__ import annotations
@@ -74,6 +80,8 @@ class SimulatorSource(Source):
         self._block = 1
         self._end: int | None = None
         self._next: asyncio.Future | None = None
+        self._rendered = 0  # samples rendered so far: a cue can only start after them
+        self._cues: list[tuple[int, asyncio.Future]] = []  # (start, future Session) not yet playing
 
     # ----------------------------------------------------------------- setup
 
@@ -113,6 +121,35 @@ class SimulatorSource(Source):
         if isinstance(state, dict) and "index" in state:
             self._index = int(state["index"])
             self._gap = int(state.get("gap", 0))
+
+    # ----------------------------------------------------- playing a person
+
+    def perform(self, gesture: str, emotion: str, participant: str, start: int, end: int) -> int:
+        """Play ``gesture`` with ``emotion`` as ``participant`` over stream samples [start, end);
+        returns the start actually used (not before the next sample to render: what is rendered
+        stays as it was). Call it from the event loop, while the source runs."""
+        self._ensure()
+        sim = self.sim
+        assert sim is not None
+        start = max(int(start), self._rendered)
+        if end > start:
+            fut = asyncio.ensure_future(asyncio.to_thread(sim.performance, gesture, emotion, participant,
+                                                          start, int(end)))
+            self._cues.append((start, fut))
+        return start
+
+    async def _cued(self, i1: int) -> None:
+        """Install every cued gesture that starts before sample ``i1`` (waiting for its compile)."""
+        due = [c for c in self._cues if c[0] < i1]
+        if not due:
+            return
+        self._cues = [c for c in self._cues if c[0] >= i1]
+        assert self.sim is not None
+        for start, fut in due:
+            try:
+                self.sim.perform(start, await fut)
+            except Exception as exc:  # a bad cue is the caller's mistake: the stream goes on without it
+                self.ctx.log.error("%s: cannot perform the cued gesture at sample %d: %s", self.ctx.node, start, exc)
 
     # ------------------------------------------------------------------- run
 
@@ -159,7 +196,10 @@ class SimulatorSource(Source):
                         await _sleep(wait)
                 else:
                     await _sleep(0)
+                if self._cues:
+                    await self._cued(i1)
                 data, mask = sim.render(i0, i1)
+                self._rendered = i1
                 if mask is None or sim.artefacts.spec.drops.fill != "gap":
                     await emit("samples", SampleBlock(index=i0, rate=rate, data=data, gap_before=self._gap))
                     self._index, self._gap = i1, 0
@@ -168,6 +208,8 @@ class SimulatorSource(Source):
         finally:
             if self._next is not None and not self._next.done():
                 self._next.cancel()
+            for _, fut in self._cues:
+                fut.cancel()
 
     async def _emit_with_gaps(self, emit: EmitFn, i0: int, data: np.ndarray, mask: np.ndarray) -> None:
         """The block's runs of good samples, each announcing the dropped ones before it.

@@ -271,7 +271,8 @@ def timeline(sc: Scenario) -> tuple[list[Span], list[Participant]]:
             refs = people if step.participants == "all" else [who(r) for r in step.participants]
             for pk, person in enumerate(refs):
                 rng = np.random.default_rng([sc.seed, 0x9807, i, people.index(person)])
-                for trial, (emotion, gestures) in enumerate(_trials(step, rng)):
+                trials = protocol_trials(step.trials_per_emotion, step.gestures_per_trial, rng)
+                for trial, (emotion, _, gestures) in enumerate(trials):
                     idle = step.video + step.questionnaire
                     if idle > 0:
                         spans.append(Span(t, t + idle, trial=trial))
@@ -289,22 +290,24 @@ def timeline(sc: Scenario) -> tuple[list[Span], list[Participant]]:
     return spans, people
 
 
-def _trials(step: ProtocolStep, rng: np.random.Generator) -> list[tuple[str, list[str]]]:
-    """Trials in video order: (emotion, its distinct gestures), each emotion's slots
-    covering every gesture before any repeats."""
-    k = step.gestures_per_trial
-    trials: list[tuple[str, list[str]]] = []
+def protocol_trials(trials_per_emotion: int, gestures_per_trial: int,
+                    rng: np.random.Generator) -> list[tuple[str, int, list[str]]]:
+    """The emotion experiment's trials in video order: (emotion, which of that emotion's videos
+    (0-based), its distinct gestures), each emotion's slots covering every gesture before any
+    repeats. ``bioai2d collect`` draws a real participant's session from the same function."""
+    k = gestures_per_trial
+    trials: list[tuple[str, int, list[str]]] = []
     for emotion in EMOTIONS:
-        slots = step.trials_per_emotion * k
+        slots = trials_per_emotion * k
         for _ in range(200):
             pool: list[str] = []
             while len(pool) < slots:
                 pool.extend(rng.permutation(GESTURES).tolist())
             pool = pool[:slots]
-            chunks = [pool[j * k:(j + 1) * k] for j in range(step.trials_per_emotion)]
+            chunks = [pool[j * k:(j + 1) * k] for j in range(trials_per_emotion)]
             if all(len(set(c)) == len(c) for c in chunks):
                 break
-        trials.extend((emotion, c) for c in chunks)
+        trials.extend((emotion, v, c) for v, c in enumerate(chunks))
     order = rng.permutation(len(trials))
     return [trials[j] for j in order]
 

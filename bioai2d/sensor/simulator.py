@@ -36,7 +36,7 @@ from .artefacts import ArtefactRenderer, Artefacts
 from .film import film_for_profile
 from .gestures import generate
 from .hairs import HairArray
-from .scenario import Scenario, Span, timeline
+from .scenario import GestureStep, PersonSpec, Scenario, Span, timeline
 from .tribo import HairEvents, Tribo, _smooth
 
 
@@ -224,6 +224,7 @@ class Simulation:
         self.loop = loop
         self.rate = float(profile.adc.rate)
         self._sessions: dict[int, Session] = {}
+        self._performed: list[tuple[int, int, Session]] = []  # (start, stop, session): gestures on cue
         first = self.session(0)
         self.pass_length = first.n
         self.artefacts = ArtefactRenderer(profile, artefacts or scenario.artefacts, self.seed,
@@ -265,7 +266,34 @@ class Simulation:
             if self.loop or k == 0:
                 out[pos - i0 : pos - i0 + take] = self.session(k).render(off, off + take)
             pos += take
+        self._performed = [p for p in self._performed if p[1] > i0]  # a stream only moves forward
+        for start, stop, sess in self._performed:
+            a, b = max(start, i0), min(stop, i1)
+            if a < b:
+                out[a - i0 : b - i0] += sess.render(a - start, b - start)
         return out
+
+    # ------------------------------------------------------- gestures on cue
+    def performance(self, gesture: str, emotion: str, participant: str, start: int, end: int) -> Session:
+        """One gesture over samples [start, end) as a session of its own (pure: compile it in
+        any thread, then :meth:`perform` it): how ``bioai2d collect``'s prompts are played by
+        a simulated participant. The person is the scenario's of that id (its drawn factors), or
+        one of average factors; the draw is seeded by (seed, start), so a take repeats."""
+        people = self.scenario.participants
+        if participant not in {p.id for p in self.scenario.people()}:
+            people = people.model_copy(update={"people": [*people.people, PersonSpec(id=participant)]})
+        step = GestureStep(gesture=gesture, emotion=emotion, duration=(end - start) / self.rate,
+                           participant=participant)
+        sc = Scenario(seed=self.seed, region=self.scenario.region, participants=people, session=[step])
+        return Session(self.profile, sc, self.seed, start)
+
+    def perform(self, start: int, session: Session) -> None:
+        """Add ``session``'s pulses to the stream from sample ``start`` on (over whatever the
+        scenario plays there; the noise is the stream's, drawn once). Samples already rendered
+        are not changed: give a ``start`` ahead of the stream."""
+        # the release tail of a last contact may outlast the gesture's span
+        stop = start + max(session.n, int(session.seg_end.max()) if session.seg_end.size else 0)
+        self._performed.append((int(start), stop, session))
 
     def render(self, i0: int, i1: int) -> tuple[np.ndarray, np.ndarray | None]:
         """Samples [i0, i1) as the ADC delivers them, and the dropped-sample mask (or None)."""
