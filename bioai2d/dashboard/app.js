@@ -12,6 +12,7 @@
     classifier: ["gesture", "emotion"],
     agent: ["mood", "action"],
     health: ["status"],
+    prompt: ["status"],   // bioai2d collect's prompts are status events of kind "prompt"
   };
   const KEEP_TOUCH_S = 3.0;     // touch points stay on the pad this long (stream time)
   const KEEP_TRACK_S = 8.0;     // a track's trail is kept this long after its last point
@@ -38,7 +39,7 @@
     scope: [],            // bins {t, lo: [4], hi: [4]}
     spikes: [],           // spike times (s)
     force: [], speed: [], // [t, value]
-    gesture: null, emotion: null, mood: null, action: null,
+    gesture: null, emotion: null, mood: null, action: null, prompt: null,
     stats: null, idle: new Set(), activeNodes: new Set(), events: [],
     rx: { msgs: 0, bytes: 0, byTopic: {} },
     rates: { msgs: 0, bytes: 0 },
@@ -236,6 +237,7 @@
       $("utterance").textContent = m.utterance ? `“${m.utterance}”` : "…";
     },
     status(m) {
+      if (m.kind === "prompt") { dash.prompt = m; renderPrompt(m); return; }  // once a second: not an "event"
       if (m.kind === "stats") { dash.stats = m; renderHealth(); return; }
       if (m.kind === "demand") {
         dash.idle = new Set(m.idle || []); dash.activeNodes = new Set(m.active || []);
@@ -248,6 +250,17 @@
       }
     },
   };
+
+  // An enrolment prompt (bioai2d collect, docs/classifier.md): the step, and the seconds of it left.
+  function renderPrompt(m) {
+    const sec = $("panel-prompt");
+    sec.classList.remove("unprompted");
+    sec.classList.toggle("go", m.phase === "gesture");
+    $("prompt-text").textContent = m.phase === "end" ? "Session ended" : m.text;
+    $("prompt-left").textContent = typeof m.remaining === "number" && m.phase !== "ready" ? `${m.remaining} s` : "";
+    $("prompt-meta").textContent = [m.participant, m.trial ? `trial ${m.trial}/${m.trials}` : "",
+      m.emotion || "", m.video || ""].filter(Boolean).join(" · ");
+  }
 
   function resetTimeline() {
     dash.tNow = 0;

@@ -254,7 +254,9 @@ class Runtime:
         msg = Status(self.clock_index, self.clock_rate, node=node, kind=kind, detail=detail, wall=time.time())
         self.status_history.append(msg)
         level = logging.WARNING if kind in ("error", "reload_failed") else logging.INFO
-        if kind == "stats":  # periodic: on the status topic and in the metrics, not every 10 s in the journal
+        # periodic: on the status topic and in the metrics, not every 10 s in the journal; and
+        # `bioai2d collect`'s prompts, once a second, which its terminal shows already
+        if kind in ("stats", "prompt"):
             level = logging.DEBUG
         log.log(level, "%s %s %s", node or "runtime", kind, detail)
         for n in self.nodes.values():
