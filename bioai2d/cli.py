@@ -43,6 +43,7 @@ COMMANDS: dict[str, str] = {
     "calibrate": "bioai2d.calibrate_cmd",
     "train": "bioai2d.train_cmd",
     "eval": "bioai2d.eval_cmd",
+    "collect": "bioai2d.collect_cmd",
 }
 
 

@@ -38,8 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def for_recording(config: GraphConfig, out: str | Path, duration: float | None = None,
-                  if_exists: str = "error") -> GraphConfig:
-    """The same graph plus a recorder on the source's samples and on every published topic."""
+                  if_exists: str = "error", status: bool = False) -> GraphConfig:
+    """The same graph plus a recorder on the source's samples and on every published topic
+    (and with ``status``, the runtime's status messages)."""
     file = str(config.path)
     sources = [s for s in config.nodes.values() if issubclass(s.cls, Source)]
     if len(sources) != 1:
@@ -50,7 +51,7 @@ def for_recording(config: GraphConfig, out: str | Path, duration: float | None =
     if not ports:
         raise ConfigError(Problem(file, src.line, f"source {src.name!r} has no sample output to record"))
     cls = registry.load(RECORDER_PLUGIN)
-    params = {"path": str(Path(out).resolve()), "if_exists": if_exists, "samples_topic": ports[0]}
+    params = {"path": str(Path(out).resolve()), "if_exists": if_exists, "samples_topic": ports[0], "status": status}
     if duration is not None:
         params["duration"] = duration
     try:
