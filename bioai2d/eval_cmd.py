@@ -58,6 +58,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_recording_arguments(g)
     g.add_argument("--test-participants", type=int, default=10, metavar="N", help="simulated held-out participants")
     g.add_argument("--test-population", type=int, default=2, metavar="SEED", help="their population seed (not the training one)")
+    g.add_argument("--pads", type=int, default=0, metavar="N",
+                   help="N held-out participants each on a pad of their own, drawn from the ranges of "
+                        "bioai2d.sensor.pads (gain x0.2-5, pulse width x0.5-2, noise x0.3-3, hum, film, hairs): "
+                        "what to expect on a pad the model never saw (replaces --test-participants)")
     g.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of each label per participant")
     g.add_argument("--cache", default=".bioai2d-cache", metavar="DIR", help="where windows are cached ('' = nowhere)")
     g.add_argument("--workers", type=int, default=2, help="processes simulating participants")
@@ -88,7 +92,8 @@ def _model_paths(args) -> list[Path]:
 
 def evaluate_paths(paths: list[Path], threads: int = 1, test_participants: int = 10, test_population: int = 2,
                    duration: float = 10.0, cache: str | Path | None = ".bioai2d-cache", workers: int = 1,
-                   recordings: list[tuple[Path, Path | None]] | None = None, log=lambda s: None):
+                   recordings: list[tuple[Path, Path | None]] | None = None, log=lambda s: None,
+                   pads: bool = False):
     """Evaluate model files on held-out people (simulated, or ``recordings``: (recording, labels) pairs):
     a list of :class:`bioai2d.classify.evaluate.Report`, one per model, in the order given."""
     from .classify import dataset
@@ -109,7 +114,7 @@ def evaluate_paths(paths: list[Path], threads: int = 1, test_participants: int =
                 train_pop = m.meta.get("training", {}).get("population")
                 if train_pop is not None and int(train_pop) == test_population:
                     raise UserError(f"--test-population {test_population} is the population {m.path.name} was trained on")
-                spec = dataset.SimSpec(test_population, test_participants, duration)
+                spec = dataset.SimSpec(test_population, test_participants, duration, pads=pads)
                 data[key] = dataset.simulated(spec, m.episodes, Path(cache) if cache else None, workers, log)
         return data[key]
 
@@ -187,8 +192,13 @@ def run(args: argparse.Namespace) -> int:
     if args.cv:
         return run_cv(args, log)
     recordings = recording_pairs(args) or None
-    reports = evaluate_paths(_model_paths(args), args.threads, args.test_participants, args.test_population,
-                             args.duration, args.cache, args.workers, recordings, log)
+    if args.pads < 0:
+        raise UserError("--pads: need 0 (the default pad) or more")
+    if args.pads and recordings:
+        raise UserError("--pads draws simulated pads; it does not go with --recording")
+    reports = evaluate_paths(_model_paths(args), args.threads, args.pads or args.test_participants,
+                             args.test_population, args.duration, args.cache, args.workers, recordings, log,
+                             pads=bool(args.pads))
     for r in reports:
         if args.png:
             confusion_pngs(Path(args.png), r.name, r.confusion)

@@ -108,6 +108,9 @@ def add_recipe_arguments(p) -> None:
                    help="image input (Supp. Fig. 23a)")
     p.add_argument("--scales", type=int, default=32, help="CWT scales (image rows)")
     p.add_argument("--cols", type=int, default=64, help="image columns per window")
+    p.add_argument("--scale", default="adc", choices=["adc", "window"],
+                   help="the scalogram's reference: the ADC's noise (the image follows the pad's gain) or the "
+                        "window's own largest value (the same image on a pad of any gain)")
     p.add_argument("--timing", action="store_true",
                    help="add the timing strips to the image (the pause before the episode, the time into it)")
     p.add_argument("--epochs", type=int, default=14, help="passes over the training windows")
@@ -121,7 +124,7 @@ def feature_config(args):
 
     kind = "image" if args.model == "resnet" else "waveform"
     return FeatureConfig(kind=kind, variant=args.variant, scales=args.scales, cols=args.cols,
-                         timing=args.timing and kind == "image")
+                         timing=args.timing and kind == "image", scale=getattr(args, "scale", "adc"))
 
 
 def add_data_arguments(p: argparse.ArgumentParser) -> None:
@@ -138,6 +141,9 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of each of the 24 labels per participant")
     g.add_argument("--train-population", type=int, default=1, metavar="SEED", help="population seed of the training people")
     g.add_argument("--test-population", type=int, default=2, metavar="SEED", help="population seed of the held-out people")
+    g.add_argument("--pads", action="store_true",
+                   help="every simulated participant (training and held out) on a pad of their own, drawn from "
+                        "the ranges of bioai2d.sensor.pads: a model for pads it never saw")
     g.add_argument("--cache", default=".bioai2d-cache", metavar="DIR", help="where windows are cached ('' = nowhere)")
     g.add_argument("--workers", type=int, default=2, help="processes simulating participants")
 
@@ -160,6 +166,8 @@ def load_data(args, config, log):
     from .classify import dataset, split
 
     if args.recordings:
+        if args.pads:
+            raise UserError("--pads draws simulated pads; your recordings are of your own pad")
         h = split.parse(args.holdout, args.holdout_fraction)
         train, test, h = split.split(dataset.from_recordings(recording_pairs(args), config), h)
         log(h.describe())
@@ -172,10 +180,10 @@ def load_data(args, config, log):
             raise UserError(f"{what}: need at least 1")
     if args.train_population == args.test_population:
         raise UserError("--train-population and --test-population must differ (held-out people must be new)")
-    tr = dataset.simulated(dataset.SimSpec(args.train_population, args.train_participants, args.duration), config,
-                           cache, args.workers, log)
-    te = dataset.simulated(dataset.SimSpec(args.test_population, args.test_participants, args.duration), config,
-                           cache, args.workers, log)
+    tr = dataset.simulated(dataset.SimSpec(args.train_population, args.train_participants, args.duration,
+                                           pads=args.pads), config, cache, args.workers, log)
+    te = dataset.simulated(dataset.SimSpec(args.test_population, args.test_participants, args.duration,
+                                           pads=args.pads), config, cache, args.workers, log)
     return tr, te, {"by": "population", "population": args.test_population}
 
 
@@ -218,6 +226,7 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log, holdout:
             "command": "bioai2d train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["train"] else "",
             "data": ("simulated" if not args.recordings else "recordings"),
             "population": None if args.recordings else args.train_population,
+            "pads": bool(getattr(args, "pads", False)) and not args.recordings,
             "heldout_population": None if args.recordings else args.test_population,
             "holdout": holdout,
             "train_windows": len(train), "train_participants": len(train.participants),

@@ -258,13 +258,17 @@ def windows_from_signal(samples: np.ndarray, rate: float, labels: list[dict[str,
 
 @dataclass(frozen=True)
 class SimSpec:
-    """Synthetic participants ``population``/1..``count``, each doing all 24 labels once."""
+    """Synthetic participants ``population``/1..``count``, each doing all 24 labels once:
+    on the default pad, or (``pads``) each on a pad of their own, pad k of
+    ``population`` (:func:`bioai2d.sensor.pads.draw_pad`): a population of
+    pads as well as of people, never one of another population's."""
 
     population: int = 1
     count: int = 8
     duration: float = 10.0
     rest: float = 2.5
     spread: tuple[tuple[str, float], ...] = (("speed", 0.2), ("force", 0.2), ("rhythm", 0.12), ("irregularity", 0.25))
+    pads: bool = False
 
 
 def participant_scenario(spec: SimSpec, k: int):
@@ -296,16 +300,29 @@ def _simulate_one(args) -> WindowSet:
     from ..sensor.simulator import simulate
 
     sc = participant_scenario(spec, k)
-    res = simulate(default_profile(), sc)
+    if spec.pads:
+        from ..sensor.pads import draw_pad
+
+        profile, artefacts = draw_pad(spec.population, k)
+    else:
+        profile, artefacts = default_profile(), None
+    res = simulate(profile, sc, artefacts=artefacts)
     name = f"pop{spec.population}/{res.gestures[0]['participant']}" if res.gestures else f"pop{spec.population}/{k}"
     rows = [dict(g, participant=name) for g in res.gesture_rows()]
-    return windows_from_signal(res.samples, res.rate, rows, config, source=sc.name, recording=name)
+    # the front end's locator knows the pad (as a user's scene names its profile)
+    return windows_from_signal(res.samples, res.rate, rows, config, source=sc.name, recording=name,
+                               profile=profile if spec.pads else None)
 
 
 def _cache_path(cache: Path, spec: SimSpec, config: EpisodeConfig) -> Path:
-    key = hashlib.sha1(json.dumps([vars(spec), config.to_dict(), DETECTOR, 2], sort_keys=True, default=list)
+    sv = {k: v for k, v in vars(spec).items() if k != "pads" or v}  # (the keys of caches from before pads)
+    if spec.pads:
+        from ..sensor.pads import PADS_VERSION
+
+        sv["pads"] = PADS_VERSION  # a change to how pads are drawn is a new data set
+    key = hashlib.sha1(json.dumps([sv, config.to_dict(), DETECTOR, 2], sort_keys=True, default=list)
                        .encode()).hexdigest()[:12]
-    return cache / f"sim-pop{spec.population}-{spec.count}x{spec.duration:g}-{key}.npz"
+    return cache / f"sim-pop{spec.population}{'pads' if spec.pads else ''}-{spec.count}x{spec.duration:g}-{key}.npz"
 
 
 def _cached_prefix(cache: Path, spec: SimSpec, config: EpisodeConfig) -> tuple[int, WindowSet | None]:
@@ -313,7 +330,7 @@ def _cached_prefix(cache: Path, spec: SimSpec, config: EpisodeConfig) -> tuple[i
     the same spec: participant k depends only on (population, k), never on the count, so growing a
     training population simulates only the new people."""
     best = 0
-    for f in cache.glob(f"sim-pop{spec.population}-*x{spec.duration:g}-*.npz"):
+    for f in cache.glob(f"sim-pop{spec.population}{'pads' if spec.pads else ''}-*x{spec.duration:g}-*.npz"):
         try:
             m = int(f.name.split("-")[2].split("x")[0])
         except ValueError:

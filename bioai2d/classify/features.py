@@ -50,6 +50,9 @@ VARIANTS = ("cwt", "cwt_freq", "cwt_force", "cwt_freq_force")
 #: The pause before an episode is capped at this (s): longer is "a new start" (and the first episode).
 PAUSE_CAP = 10.0
 KINDS = ("image", "waveform")
+SCALES = ("adc", "window")
+#: scale "window": decades below the window's largest value that the image shows
+SCALE_DECADES = 3.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,11 @@ class FeatureConfig:
     force_ref: float = 1e-4  # N (the locator's force is a placeholder gain of the pulse sum)
     r_ex: float = 1e6  # ohm: voltage -> current for the charge channel
     timing: bool = False  # the two timing strips (pause before the episode, time into it)
+    # the scalogram's reference: "adc", the ADC's noise (amp_ref; the image
+    # shifts with the pad's gain), or "window", the window's own largest
+    # coefficient (SCALE_DECADES below it shown): the same image on a pad of
+    # any gain, the pulses' size left to the force strip
+    scale: str = "adc"
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -77,6 +85,8 @@ class FeatureConfig:
             raise ConfigError("features: scales in 1..256, cols in 1..1024, strip in 0..32")
         if not (0 < self.fmin < self.fmax and self.cycles > 0 and self.amp_ref > 0 and self.force_ref > 0):
             raise ConfigError("features: need 0 < fmin < fmax, cycles > 0, amp_ref > 0, force_ref > 0")
+        if self.scale not in SCALES:
+            raise ConfigError(f"features: scale must be one of {', '.join(SCALES)}, got {self.scale!r}")
 
     @property
     def freq(self) -> bool:
@@ -134,10 +144,11 @@ class Featurizer:
         if x.size != self.n:
             raise ConfigError(f"features: window has {x.size} samples, the model wants {self.n}")
         if c.kind == "waveform":
-            v = _slog(x, c.amp_ref) / 3.0
+            ref = c.amp_ref if c.scale == "adc" else _window_ref(np.abs(x))
+            v = _slog(x, ref) / 3.0
             # charge (C) in units of amp_ref / r_ex over 1 ms: a mV pulse of 1 ms is ~1
             q = np.cumsum(x) / self.dec_rate
-            qn = _slog(q, c.amp_ref * 1e-3) / 3.0
+            qn = _slog(q, ref * 1e-3) / 3.0
             return np.stack([v, qn]).astype(np.float32)
         img = np.zeros(self.shape, dtype=np.float32)
         S = c.strip
@@ -159,5 +170,13 @@ class Featurizer:
             img[0, top:top + S, :] = math.log10(1.0 + pause)
             img[0, top + S:top + 2 * S, :] = math.log10(1.0 + into) / 1.5
             top += 2 * S
-        img[0, top:, :] = np.log10(1.0 + self.bank.image(x) / c.amp_ref) / 3.0
+        w = self.bank.image(x)
+        ref = c.amp_ref if c.scale == "adc" else _window_ref(w)
+        img[0, top:, :] = np.log10(1.0 + w / ref) / 3.0
         return img
+
+
+def _window_ref(a: np.ndarray) -> float:
+    """scale "window": SCALE_DECADES below the largest of ``a`` (>= 0), never 0 (a silent window)."""
+    m = float(a.max()) if a.size else 0.0
+    return max(m * 10.0 ** -SCALE_DECADES, 1e-30) if math.isfinite(m) else 1.0
