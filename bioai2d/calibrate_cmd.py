@@ -98,6 +98,7 @@ def spikes_of(config, recording, block_s: float = 0.1) -> list:
     """Run the scene's stages upstream of (and including) its spike-emitting node
     over the recording's samples, in order, synchronously; return the spikes."""
     from .messages import SampleBlock, Spike
+    from .recording import stretches
     from .stage import Source, StageContext
 
     file = str(config.path)
@@ -139,10 +140,14 @@ def spikes_of(config, recording, block_s: float = 0.1) -> list:
     rate = float(recording.rate)
     step = max(1, int(round(block_s * rate)))
     ports = {e.src_port for e in config.out_edges(source) if e.dst in stages}
-    for i in range(0, data.shape[0], step):
-        blk = SampleBlock(index=i, rate=rate, data=data[i:i + step])
-        for port in ports:
-            push(source, port, blk)
+    # as a replay plays it: a block never spans a gap, and its index jumps over the missing
+    # samples, so a spike's t0 + index / rate is on the points file's time axis
+    for index, start, stop, missing in stretches(data.shape[0], getattr(recording, "gaps", ()) or ()):
+        for i in range(start, stop, step):
+            blk = SampleBlock(index=index + i - start, rate=rate, data=data[i:min(stop, i + step)],
+                              gap_before=missing if i == start else 0)
+            for port in ports:
+                push(source, port, blk)
     for n in order:
         for p2, m2 in stages[n].flush():
             push(n, p2, m2)

@@ -193,10 +193,17 @@ def _index(names: list[str], n: str) -> int:
 
 
 def windows(samples: np.ndarray, rate: float, config: EpisodeConfig, detector: dict | None = None,
-            profile=None) -> list[Window]:
-    """Bandpass a whole recording and cut its windows with the stage's own front end."""
+            profile=None, gaps: Iterable[tuple[int, int]] = ()) -> list[Window]:
+    """Bandpass a whole recording and cut its windows with the stage's own front end.
+
+    ``gaps``: ``(row, missing)`` (a native recording's :attr:`~bioai2d.recording.NativeRecording.gaps`).
+    The front end gets each gap-free stretch at its stream index, as a replay plays it to the live
+    stage, so a window's indices are on the recording's time axis (``index / rate`` s from row 0) and
+    the missing samples are missing (the segmenter fills them with zeros), not the next ones moved up.
+    The bandpass bridges a gap, as the ``bandpass`` stage does."""
     from ..dsp.bandpass import BandpassFilter
     from ..dsp.ratio import RatioMap
+    from ..recording import stretches
     from ..sensor.film import film_for_profile
     from ..sensor.profile import default_profile
     from .frontend import EpisodeFrontEnd
@@ -204,17 +211,22 @@ def windows(samples: np.ndarray, rate: float, config: EpisodeConfig, detector: d
     filtered = BandpassFilter(rate, 50.0, 600.0, 4).process(samples)
     fe = EpisodeFrontEnd(rate, config, detector or DETECTOR, RatioMap.from_film(film_for_profile(profile or default_profile())),
                          channels=samples.shape[1])
-    items = fe.step(0, filtered) + fe.flush()
+    items: list = []
+    for index, start, stop, _missing in stretches(filtered.shape[0], gaps):
+        items += fe.step(index, filtered[start:stop])
+    items += fe.flush()
     return [w for w in items if isinstance(w, Window)]
 
 
 def windows_from_signal(samples: np.ndarray, rate: float, labels: list[dict[str, Any]], config: EpisodeConfig,
                         participant_default: str = "user", detector: dict | None = None, profile=None,
-                        source: str = "", recording: str = "") -> WindowSet:
+                        source: str = "", recording: str = "", gaps: Iterable[tuple[int, int]] = ()) -> WindowSet:
     """Labelled windows of one recording; ``labels``: rows with t_start, t_end, gesture, emotion[, participant]
-    (a user's rows are checked first by :func:`check_spans`); ``recording``: its name (default: the
-    participant default, e.g. the file stem)."""
-    wins = windows(samples, rate, config, detector, profile)
+    (a user's rows are checked first by :func:`check_spans`), times in s from row 0 on the recording's
+    time axis, which runs on over its ``gaps`` (see :func:`windows`): a label's span is compared with
+    the windows' stream indices, never with rows; ``recording``: its name (default: the participant
+    default, e.g. the file stem)."""
+    wins = windows(samples, rate, config, detector, profile, gaps)
     spans = []
     for row in labels:
         g, e = str(row["gesture"]), str(row["emotion"])
@@ -424,8 +436,9 @@ def check_spans(rows: list[dict[str, Any]], source: Path | str, duration: float 
                 gap_s: float | None = None) -> list[dict[str, Any]]:
     """The rows sorted by time, or the first problem as an InputError naming the file, line and column:
     an unknown gesture or emotion, a reversed, empty or negative span, a span past the recording's
-    end (``duration``, s), spans that overlap, a participant left blank among named rows, or two
-    people's spans closer than ``gap_s`` (one touch episode would hold both)."""
+    end (``duration``: s from its start on its time axis, any gaps included), spans that overlap, a
+    participant left blank among named rows, or two people's spans closer than ``gap_s`` (one touch
+    episode would hold both)."""
     for r in rows:
         t0, t1 = r["t_start"], r["t_end"]
         if not (math.isfinite(t0) and math.isfinite(t1)):
@@ -494,18 +507,24 @@ def labels_for(recording: Path, labels: Path | None) -> tuple[list[dict[str, Any
 def recording_windows(rec_path: Path, lab_path: Path | None, config: EpisodeConfig) -> WindowSet:
     """One labelled recording's windows, its labels checked against it first (nothing is cut from a
     recording whose labels are wrong)."""
-    from ..recording import read_recording
+    from ..recording import read_recording, stretches
 
     rec_path = Path(rec_path)
     rows, src = labels_for(rec_path, lab_path)
     rec = read_recording(rec_path)
     t0 = float(getattr(rec, "t0", 0.0) or 0.0)
+    rate = float(rec.rate)
     n = int(np.asarray(rec.data).shape[0])
-    # labels are on the recording's own time axis; one sample of slack for a t_end written as its last t + step
+    # samples a serial link lost (or damage cost): the time axis runs on over them, the rows do not
+    gaps = [(int(r), int(m)) for r, m in getattr(rec, "gaps", ()) or ()]
+    parts = stretches(n, gaps)
+    end = parts[-1][0] + parts[-1][2] - parts[-1][1] if parts else 0  # stream index past the last row
+    # labels are on the recording's own time axis (t0 + index / rate); one sample of slack for a
+    # t_end written as its last t + step
     rows = [dict(r, t_start=r["t_start"] - t0, t_end=r["t_end"] - t0) for r in rows]
-    rows = check_spans(rows, src, duration=n / float(rec.rate) + 1.0 / float(rec.rate), gap_s=config.gap_s)
-    return windows_from_signal(np.asarray(rec.data, dtype=np.float64), float(rec.rate), rows, config,
-                               participant_default=rec_path.stem, source=src, recording=rec_path.stem)
+    rows = check_spans(rows, src, duration=end / rate + 1.0 / rate, gap_s=config.gap_s)
+    return windows_from_signal(np.asarray(rec.data, dtype=np.float64), rate, rows, config,
+                               participant_default=rec_path.stem, source=src, recording=rec_path.stem, gaps=gaps)
 
 
 def from_recordings(pairs: Iterable[tuple[Path, Path | None]], config: EpisodeConfig) -> WindowSet:
