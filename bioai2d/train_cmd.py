@@ -115,7 +115,11 @@ def add_recipe_arguments(p) -> None:
                    help="add the timing strips to the image (the pause before the episode, the time into it)")
     p.add_argument("--epochs", type=int, default=14, help="passes over the training windows")
     p.add_argument("--batch", type=int, default=64, help="windows per step")
-    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (one-cycle)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="peak learning rate (one-cycle; default 3e-3, or 1e-3 with --init)")
+    p.add_argument("--init", nargs="?", const="default", default=None, metavar="MODEL",
+                   help="fine-tune: start from this trained model's weights (no MODEL: the packaged default), "
+                        "with its network, features and episode settings")
     p.add_argument("--seed", type=int, default=0, help="initial weights and sampling: the same seed, the same model file")
 
 
@@ -208,8 +212,10 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log, holdout:
         f"{len(train)} training windows ({people(train)}), {len(test)} held out ({people(test)})")
     Xtr, _ = featurize(train, fc, config.window_s)
     Xte, _ = featurize(test, fc, config.window_s)
-    net, hist = T.train_net(arch, Xtr, train.joint, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
-                            threads=args.threads, log=log, X_val=Xte, y_val=test.joint)
+    init = getattr(args, "init_path", None)
+    lr = args.lr if args.lr is not None else (1e-3 if init is not None else 3e-3)
+    net, hist = T.train_net(arch, Xtr, train.joint, epochs=args.epochs, batch=args.batch, lr=lr, seed=args.seed,
+                            threads=args.threads, log=log, X_val=Xte, y_val=test.joint, init=init)
     P = T.predict(net, Xte)
     acc = None
     if len(test):
@@ -231,7 +237,9 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log, holdout:
             "holdout": holdout,
             "train_windows": len(train), "train_participants": len(train.participants),
             "heldout_windows": len(test), "heldout_participants": len(test.participants),
-            "epochs": args.epochs, "seed": args.seed,
+            "epochs": args.epochs, "seed": args.seed, "lr": lr,
+            "init": None if init is None else {"model": Path(init).name,
+                                               "training": getattr(args, "init_training", None)},
             "heldout_window_accuracy": acc,
         },
     }
@@ -268,6 +276,11 @@ def run(args: argparse.Namespace) -> int:
         print(s, file=sys.stderr, flush=True)
 
     config = EpisodeConfig()
+    fc = None
+    if args.init is not None:
+        if args.suite:
+            raise UserError("--init fine-tunes one model; it does not go with --suite")
+        fc, config = _init_model(args, log)
     t0 = time.perf_counter()
     train, test, holdout = load_data(args, config, log)
     log(f"data: {len(train)} training and {len(test)} held-out windows in {time.perf_counter() - t0:.0f} s")
@@ -277,5 +290,24 @@ def run(args: argparse.Namespace) -> int:
             fc = FeatureConfig(**{"scales": args.scales, "cols": args.cols, **kw})
             train_one(arch, fc, train, test, config, args, out_dir / f"{name}.onnx", log, holdout)
         return 0
-    train_one(args.model, feature_config(args), train, test, config, args, Path(args.out), log, holdout)
+    train_one(args.model, fc or feature_config(args), train, test, config, args, Path(args.out), log, holdout)
     return 0
+
+
+def _init_model(args: argparse.Namespace, log):
+    """--init: the model to start from; its network, features and episodes are the run's."""
+    from .classify.dataset import DETECTOR
+    from .classify.model import default_model_path, load_model
+
+    path = default_model_path() if args.init == "default" else Path(args.init)
+    m = load_model(path)  # a bad file: one line naming it
+    if m.meta.get("model") not in ("resnet", "tcn"):
+        raise UserError(f"{path}: --init takes a resnet or tcn model, this is {m.meta.get('model')!r}")
+    if m.meta.get("detector") != DETECTOR:
+        raise UserError(f"{path}: its episodes were cut with other detector settings ({m.meta.get('detector')}); "
+                        f"bioai2d train cuts them with {DETECTOR}")
+    args.model = m.meta["model"]
+    args.init_path = path
+    args.init_training = {k: m.meta.get("training", {}).get(k) for k in ("population", "pads", "train_participants")}
+    log(f"fine-tuning {path} ({args.model}, {m.features.variant if m.features.kind == 'image' else 'waveform'})")
+    return m.features, m.episodes

@@ -369,3 +369,43 @@ def test_leave_one_person_out(people, tmp_path, capsys):
     # one person cannot be left out of their own training
     assert main(["eval", "--cv", "--recording", str(people["anna"][0]), "--labels", str(people["anna"][1])]) == 2
     assert "at least 2 people" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------- --init: fine-tuning
+
+
+@torch_only
+def test_an_exported_models_weights_load_back_into_its_network():
+    """The exporter folds every batch norm into its convolution: loaded back, the
+    network computes the packaged model's very function (eval mode)."""
+    from bioai2d.classify import train as T
+    from bioai2d.classify.model import default_model_path, load_model
+
+    m = load_model(default_model_path())
+    shape = tuple(m.meta["input_shape"][-3:])
+    net = T.build("resnet", shape, seed=5)
+    X = np.random.default_rng(0).random((6, *shape)).astype(np.float32)
+    ref = np.concatenate([m.predict(X[i:i + 1]) for i in range(len(X))])
+    assert np.abs(T.predict(net, X) - ref).max() > 1e-2  # a fresh network is another function
+    T.load_onnx_weights(net, default_model_path(), shape)
+    assert np.abs(T.predict(net, X) - ref).max() < 1e-5
+    with pytest.raises(UserError, match="not this network|shape"):
+        T.load_onnx_weights(T.build("tcn", (2, 2000)), default_model_path(), (2, 2000))
+
+
+@torch_only
+def test_fine_tuning_starts_from_the_packaged_model_with_its_settings(people, tmp_path, capsys):
+    from bioai2d.classify.model import default_model_path, load_model
+
+    rec, lab = people["anna"]
+    out = tmp_path / "mine.onnx"
+    assert main(["train", "--init", "--out", str(out), "--recording", str(rec), "--labels", str(lab),
+                 "--holdout", "time", "--epochs", "1", "--threads", "1", "--variant", "cwt"]) == 0
+    assert "fine-tuning" in capsys.readouterr().err
+    base, mine = load_model(default_model_path()), load_model(out)
+    assert mine.features == base.features and mine.episodes == base.episodes  # not --variant cwt
+    t = mine.meta["training"]
+    assert t["init"]["model"] == "default.onnx" and t["lr"] == 1e-3
+    assert main(["train", "--init", str(rec), "--out", str(out), "--recording", str(rec), "--labels", str(lab)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(rec) in err[0]  # not a model: one line naming the file

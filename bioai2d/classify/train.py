@@ -182,11 +182,81 @@ def fit(model, X: np.ndarray, y: np.ndarray, epochs: int = 12, batch: int = 64, 
     return hist
 
 
+def load_onnx_weights(net, path, input_shape: tuple[int, ...]) -> None:
+    """Set ``net``'s weights from an exported model of the same architecture (fine-tuning).
+
+    The exporter folds each batch norm into the convolution before it (the
+    ONNX graph has a weight and a bias per Conv, in the order they run), so
+    the convolutions, met in the order the network runs them, take those, and
+    each one's batch norm becomes the identity (unit running statistics; its
+    shift carries the bias when the convolution has none): the same function
+    in eval mode, to round-off, and free to adapt in training."""
+    torch = require_torch()
+    import onnx
+    from onnx import numpy_helper
+
+    from ..errors import UserError
+
+    g = onnx.load(str(path)).graph
+    init = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    convs = [[init[n] for n in node.input[1:] if n in init] for node in g.node if node.op_type == "Conv"]
+    gemms = [[init[n] for n in node.input[1:] if n in init] for node in g.node if node.op_type == "Gemm"]
+    nn = torch.nn
+    if any(isinstance(m, nn.LSTM) for m in net.modules()):
+        raise UserError(f"{path}: --init takes a resnet or tcn model (an LSTM's weights are not mapped)")
+    order: list = []
+    outputs: dict[int, object] = {}
+    hooks = []
+
+    def hook(m, inp, out):
+        order.append((m, inp[0]))
+        outputs[id(out)] = m
+
+    for m in net.modules():
+        if isinstance(m, (nn.Conv1d, nn.Conv2d, nn.BatchNorm1d, nn.BatchNorm2d, nn.Linear)):
+            hooks.append(m.register_forward_hook(hook))
+    net.eval()
+    with torch.no_grad():
+        net(torch.zeros((1, *input_shape), dtype=torch.float32))
+    for h in hooks:
+        h.remove()
+    conv_mods = [m for m, _ in order if isinstance(m, (nn.Conv1d, nn.Conv2d))]
+    lin_mods = [m for m, _ in order if isinstance(m, nn.Linear)]
+    bn_after = {id(outputs.get(id(x))): m for m, x in order if isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d))}
+    if len(conv_mods) != len(convs) or len(lin_mods) != len(gemms):
+        raise UserError(f"{path}: not this network ({len(convs)} convolutions and {len(gemms)} linear layers, "
+                        f"the network has {len(conv_mods)} and {len(lin_mods)})")
+    with torch.no_grad():
+        for m, wb in zip(conv_mods, convs):
+            w, b = wb[0], (wb[1] if len(wb) > 1 else np.zeros(wb[0].shape[0], np.float32))
+            if tuple(m.weight.shape) != w.shape:
+                raise UserError(f"{path}: a convolution of shape {w.shape}, the network's is {tuple(m.weight.shape)}")
+            m.weight.copy_(torch.from_numpy(np.array(w)))
+            bn = bn_after.get(id(m))
+            if m.bias is not None:
+                m.bias.copy_(torch.from_numpy(b))
+                b = np.zeros_like(b)
+            if bn is None:
+                raise UserError(f"{path}: a convolution without a batch norm after it is not mapped")
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0)
+            bn.weight.fill_(float(np.sqrt(1.0 + bn.eps)))
+            bn.bias.copy_(torch.from_numpy(b))
+        for m, wb in zip(lin_mods, gemms):
+            if tuple(m.weight.shape) != wb[0].shape:
+                raise UserError(f"{path}: a linear layer of shape {wb[0].shape}, the network's is {tuple(m.weight.shape)}")
+            m.weight.copy_(torch.from_numpy(np.array(wb[0])))
+            m.bias.copy_(torch.from_numpy(np.array(wb[1])))
+
+
 def train_net(arch: str, X: np.ndarray, y: np.ndarray, *, epochs: int, batch: int, lr: float, seed: int,
               threads: int, log: Callable[[str], None] = lambda s: None, X_val: np.ndarray | None = None,
-              y_val: np.ndarray | None = None):
-    """A network of ``arch`` built from ``seed`` and fitted to (X, y): (network, history)."""
+              y_val: np.ndarray | None = None, init=None):
+    """A network of ``arch`` built from ``seed`` (or ``init``'s weights: an exported model
+    of the same architecture) and fitted to (X, y): (network, history)."""
     net = build(arch, tuple(X.shape[1:]), seed=seed)
+    if init is not None:
+        load_onnx_weights(net, init, tuple(X.shape[1:]))
     hist = fit(net, X, y, epochs=epochs, batch=batch, lr=lr, seed=seed, threads=threads, log=log,
                X_val=X_val, y_val=y_val)
     return net, hist
