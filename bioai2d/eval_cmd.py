@@ -58,6 +58,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_recording_arguments(g)
     g.add_argument("--test-participants", type=int, default=10, metavar="N", help="simulated held-out participants")
     g.add_argument("--test-population", type=int, default=2, metavar="SEED", help="their population seed (not the training one)")
+    g.add_argument("--pad", metavar="P:K", default=None,
+                   help="the held-out participants all on pad K of population P of bioai2d.sensor.pads")
     g.add_argument("--pads", type=int, default=0, metavar="N",
                    help="N held-out participants each on a pad of their own, drawn from the ranges of "
                         "bioai2d.sensor.pads (gain x0.2-5, pulse width x0.5-2, noise x0.3-3, hum, film, hairs): "
@@ -93,7 +95,7 @@ def _model_paths(args) -> list[Path]:
 def evaluate_paths(paths: list[Path], threads: int = 1, test_participants: int = 10, test_population: int = 2,
                    duration: float = 10.0, cache: str | Path | None = ".bioai2d-cache", workers: int = 1,
                    recordings: list[tuple[Path, Path | None]] | None = None, log=lambda s: None,
-                   pads: bool = False):
+                   pads: bool = False, pad: tuple[int, int] | None = None):
     """Evaluate model files on held-out people (simulated, or ``recordings``: (recording, labels) pairs):
     a list of :class:`bioai2d.classify.evaluate.Report`, one per model, in the order given."""
     from .classify import dataset
@@ -114,7 +116,7 @@ def evaluate_paths(paths: list[Path], threads: int = 1, test_participants: int =
                 train_pop = m.meta.get("training", {}).get("population")
                 if train_pop is not None and int(train_pop) == test_population:
                     raise UserError(f"--test-population {test_population} is the population {m.path.name} was trained on")
-                spec = dataset.SimSpec(test_population, test_participants, duration, pads=pads)
+                spec = dataset.SimSpec(test_population, test_participants, duration, pads=pads, pad=pad)
                 data[key] = dataset.simulated(spec, m.episodes, Path(cache) if cache else None, workers, log)
         return data[key]
 
@@ -194,11 +196,16 @@ def run(args: argparse.Namespace) -> int:
     recordings = recording_pairs(args) or None
     if args.pads < 0:
         raise UserError("--pads: need 0 (the default pad) or more")
-    if args.pads and recordings:
-        raise UserError("--pads draws simulated pads; it does not go with --recording")
+    from .sensor.pads import parse_pad
+
+    pad = parse_pad(args.pad) if args.pad is not None else None
+    if (args.pads or pad) and recordings:
+        raise UserError("--pads and --pad draw simulated pads; they do not go with --recording")
+    if args.pads and pad:
+        raise UserError("--pad (one pad for everyone) and --pads (a pad each) exclude each other")
     reports = evaluate_paths(_model_paths(args), args.threads, args.pads or args.test_participants,
                              args.test_population, args.duration, args.cache, args.workers, recordings, log,
-                             pads=bool(args.pads))
+                             pads=bool(args.pads), pad=pad)
     for r in reports:
         if args.png:
             confusion_pngs(Path(args.png), r.name, r.confusion)

@@ -145,6 +145,9 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds of each of the 24 labels per participant")
     g.add_argument("--train-population", type=int, default=1, metavar="SEED", help="population seed of the training people")
     g.add_argument("--test-population", type=int, default=2, metavar="SEED", help="population seed of the held-out people")
+    g.add_argument("--pad", metavar="P:K", default=None,
+                   help="every simulated participant (training and held out) on one pad: pad K of population "
+                        "P of bioai2d.sensor.pads (with --init: a few people of a pad the model never saw)")
     g.add_argument("--pads", action="store_true",
                    help="every simulated participant (training and held out) on a pad of their own, drawn from "
                         "the ranges of bioai2d.sensor.pads: a model for pads it never saw")
@@ -170,8 +173,8 @@ def load_data(args, config, log):
     from .classify import dataset, split
 
     if args.recordings:
-        if args.pads:
-            raise UserError("--pads draws simulated pads; your recordings are of your own pad")
+        if args.pads or args.pad is not None:
+            raise UserError("--pads and --pad draw simulated pads; your recordings are of your own pad")
         h = split.parse(args.holdout, args.holdout_fraction)
         train, test, h = split.split(dataset.from_recordings(recording_pairs(args), config), h)
         log(h.describe())
@@ -184,10 +187,15 @@ def load_data(args, config, log):
             raise UserError(f"{what}: need at least 1")
     if args.train_population == args.test_population:
         raise UserError("--train-population and --test-population must differ (held-out people must be new)")
+    from .sensor.pads import parse_pad
+
+    pad = parse_pad(args.pad) if args.pad is not None else None
+    if pad is not None and args.pads:
+        raise UserError("--pad (one pad for everyone) and --pads (a pad each) exclude each other")
     tr = dataset.simulated(dataset.SimSpec(args.train_population, args.train_participants, args.duration,
-                                           pads=args.pads), config, cache, args.workers, log)
+                                           pads=args.pads, pad=pad), config, cache, args.workers, log)
     te = dataset.simulated(dataset.SimSpec(args.test_population, args.test_participants, args.duration,
-                                           pads=args.pads), config, cache, args.workers, log)
+                                           pads=args.pads, pad=pad), config, cache, args.workers, log)
     return tr, te, {"by": "population", "population": args.test_population}
 
 
@@ -233,6 +241,7 @@ def train_one(arch: str, fc, train, test, config, args, out: Path, log, holdout:
             "data": ("simulated" if not args.recordings else "recordings"),
             "population": None if args.recordings else args.train_population,
             "pads": bool(getattr(args, "pads", False)) and not args.recordings,
+            "pad": None if args.recordings or args.pad is None else args.pad,
             "heldout_population": None if args.recordings else args.test_population,
             "holdout": holdout,
             "train_windows": len(train), "train_participants": len(train.participants),

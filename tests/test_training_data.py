@@ -391,6 +391,14 @@ def test_an_exported_models_weights_load_back_into_its_network():
     assert np.abs(T.predict(net, X) - ref).max() < 1e-5
     with pytest.raises(UserError, match="not this network|shape"):
         T.load_onnx_weights(T.build("tcn", (2, 2000)), default_model_path(), (2, 2000))
+    # fine-tuning keeps the batch norms' statistics (a few people's batches would
+    # replace the loaded model's with theirs): at a vanishing learning rate the
+    # function stays the model's; training them as usual would not
+    y = np.arange(len(X)) % 24
+    T.fit(net, X, y, epochs=1, batch=3, lr=1e-12, threads=1, freeze_bn=True)
+    assert np.abs(T.predict(net, X) - ref).max() < 1e-4
+    T.fit(net, X, y, epochs=1, batch=3, lr=1e-12, threads=1)
+    assert np.abs(T.predict(net, X) - ref).max() > 1e-3
 
 
 @torch_only

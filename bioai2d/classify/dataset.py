@@ -281,6 +281,7 @@ class SimSpec:
     rest: float = 2.5
     spread: tuple[tuple[str, float], ...] = (("speed", 0.2), ("force", 0.2), ("rhythm", 0.12), ("irregularity", 0.25))
     pads: bool = False
+    pad: tuple[int, int] | None = None  # everyone on this one pad (population, k) instead
 
 
 def participant_scenario(spec: SimSpec, k: int):
@@ -312,10 +313,11 @@ def _simulate_one(args) -> WindowSet:
     from ..sensor.simulator import simulate
 
     sc = participant_scenario(spec, k)
-    if spec.pads:
+    drawn = spec.pad is not None or spec.pads
+    if drawn:
         from ..sensor.pads import draw_pad
 
-        profile, artefacts = draw_pad(spec.population, k)
+        profile, artefacts = draw_pad(*spec.pad) if spec.pad is not None else draw_pad(spec.population, k)
     else:
         profile, artefacts = default_profile(), None
     res = simulate(profile, sc, artefacts=artefacts)
@@ -323,18 +325,23 @@ def _simulate_one(args) -> WindowSet:
     rows = [dict(g, participant=name) for g in res.gesture_rows()]
     # the front end's locator knows the pad (as a user's scene names its profile)
     return windows_from_signal(res.samples, res.rate, rows, config, source=sc.name, recording=name,
-                               profile=profile if spec.pads else None)
+                               profile=profile if drawn else None)
 
 
 def _cache_path(cache: Path, spec: SimSpec, config: EpisodeConfig) -> Path:
-    sv = {k: v for k, v in vars(spec).items() if k != "pads" or v}  # (the keys of caches from before pads)
-    if spec.pads:
+    # (the keys of caches from before pads: a field at its default is left out)
+    sv = {k: v for k, v in vars(spec).items() if k not in ("pads", "pad") or v}
+    if spec.pads or spec.pad is not None:
         from ..sensor.pads import PADS_VERSION
 
         sv["pads"] = PADS_VERSION  # a change to how pads are drawn is a new data set
     key = hashlib.sha1(json.dumps([sv, config.to_dict(), DETECTOR, 2], sort_keys=True, default=list)
                        .encode()).hexdigest()[:12]
-    return cache / f"sim-pop{spec.population}{'pads' if spec.pads else ''}-{spec.count}x{spec.duration:g}-{key}.npz"
+    return cache / f"sim-pop{spec.population}{_pad_tag(spec)}-{spec.count}x{spec.duration:g}-{key}.npz"
+
+
+def _pad_tag(spec: SimSpec) -> str:
+    return f"pad{spec.pad[0]}_{spec.pad[1]}" if spec.pad is not None else ("pads" if spec.pads else "")
 
 
 def _cached_prefix(cache: Path, spec: SimSpec, config: EpisodeConfig) -> tuple[int, WindowSet | None]:
@@ -342,7 +349,7 @@ def _cached_prefix(cache: Path, spec: SimSpec, config: EpisodeConfig) -> tuple[i
     the same spec: participant k depends only on (population, k), never on the count, so growing a
     training population simulates only the new people."""
     best = 0
-    for f in cache.glob(f"sim-pop{spec.population}{'pads' if spec.pads else ''}-*x{spec.duration:g}-*.npz"):
+    for f in cache.glob(f"sim-pop{spec.population}{_pad_tag(spec)}-*x{spec.duration:g}-*.npz"):
         try:
             m = int(f.name.split("-")[2].split("x")[0])
         except ValueError:

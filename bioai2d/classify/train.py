@@ -135,9 +135,11 @@ def build(arch: str, input_shape: tuple[int, ...], n_out: int = 24, seed: int = 
 def fit(model, X: np.ndarray, y: np.ndarray, epochs: int = 12, batch: int = 64, lr: float = 3e-3,
         seed: int = 0, threads: int = 2, weight_decay: float = 1e-4,
         log: Callable[[str], None] = lambda s: None, X_val: np.ndarray | None = None,
-        y_val: np.ndarray | None = None) -> dict[str, Any]:
+        y_val: np.ndarray | None = None, freeze_bn: bool = False) -> dict[str, Any]:
     """AdamW with a one-cycle learning rate; class-balanced sampling (slaps and presses give
-    fewer windows than tickles). Returns the training history."""
+    fewer windows than tickles). Returns the training history. ``freeze_bn``: the batch
+    norms keep their running statistics (fine-tuning: a loaded model's are its own, and a
+    few people's batches would replace them with theirs)."""
     torch = require_torch()
     torch.manual_seed(seed)
     torch.set_num_threads(threads)
@@ -153,8 +155,12 @@ def fit(model, X: np.ndarray, y: np.ndarray, epochs: int = 12, batch: int = 64, 
     lossf = torch.nn.CrossEntropyLoss(label_smoothing=0.05)
     hist: dict[str, Any] = {"epochs": []}
     t0 = time.perf_counter()
+    bns = [m for m in model.modules() if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d))]
     for ep in range(epochs):
         model.train()
+        if freeze_bn:
+            for m in bns:
+                m.eval()
         idx = rng.choice(len(y), size=steps * batch, p=w)
         tot, right = 0.0, 0
         for s in range(steps):
@@ -241,7 +247,7 @@ def load_onnx_weights(net, path, input_shape: tuple[int, ...]) -> None:
             bn.running_mean.zero_()
             bn.running_var.fill_(1.0)
             bn.weight.fill_(float(np.sqrt(1.0 + bn.eps)))
-            bn.bias.copy_(torch.from_numpy(b))
+            bn.bias.copy_(torch.from_numpy(np.array(b)))
         for m, wb in zip(lin_mods, gemms):
             if tuple(m.weight.shape) != wb[0].shape:
                 raise UserError(f"{path}: a linear layer of shape {wb[0].shape}, the network's is {tuple(m.weight.shape)}")
@@ -258,7 +264,7 @@ def train_net(arch: str, X: np.ndarray, y: np.ndarray, *, epochs: int, batch: in
     if init is not None:
         load_onnx_weights(net, init, tuple(X.shape[1:]))
     hist = fit(net, X, y, epochs=epochs, batch=batch, lr=lr, seed=seed, threads=threads, log=log,
-               X_val=X_val, y_val=y_val)
+               X_val=X_val, y_val=y_val, freeze_bn=init is not None)
     return net, hist
 
 

@@ -139,3 +139,17 @@ def describe(profile: SensorProfile, base: SensorProfile | None = None) -> dict[
             "r_ex": profile.adc.r_ex / b.adc.r_ex, "noise": profile.adc.noise / b.adc.noise,
             "pitch": profile.hairs.pitch / b.hairs.pitch, "recovery": profile.hairs.recovery / b.hairs.recovery,
             "mains": float(profile.mains)}
+
+
+def parse_pad(text: str) -> tuple[int, int]:
+    """``P:K`` (pad K of population P) as a pair; a UserError naming the value otherwise."""
+    from ..errors import UserError
+
+    try:
+        p, k = (int(v) for v in str(text).split(":"))
+    except ValueError:
+        raise UserError(f"--pad: expected POPULATION:K (e.g. 3:1), got {text!r}") from None
+    if p < 0 or k < 1:
+        raise UserError(f"--pad: need a population >= 0 and a pad number >= 1, got {text!r}")
+    return p, k
+
