@@ -160,8 +160,10 @@ def run_cv(args: argparse.Namespace, log) -> int:
     require_torch()
     config = EpisodeConfig()
     ws = dataset.from_recordings(recording_pairs(args), config)
-    recipe = crossval.Recipe(args.model, feature_config(args), args.epochs, args.batch, args.lr, args.seed,
-                             args.threads)
+    if args.init is not None:
+        raise UserError("--init fine-tunes one model (bioai2d train); --cv trains each fold afresh")
+    lr = 3e-3 if args.lr is None else args.lr
+    recipe = crossval.Recipe(args.model, feature_config(args), args.epochs, args.batch, lr, args.seed, args.threads)
     res = crossval.cross_validate(ws, recipe, config.window_s, log)
     n = len(res.folds)
     print(f"leave-one-person-out cross-validation: {n} people, each held out in turn, {args.model} trained on "

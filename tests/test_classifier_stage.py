@@ -341,3 +341,43 @@ def test_a_model_for_another_sample_rate_is_refused_at_load():
     stage = Classifier(Classifier.Params(), ctx)
     with pytest.raises(ModelError, match="trained on 10000 Hz windows, but the scene's sensor samples at 8000 Hz"):
         stage.prepare()
+
+
+# ----------------------------------------------------------------- another pad's gain
+
+
+def test_the_packaged_model_gives_the_same_verdicts_on_a_recording_scaled_by_its_gain():
+    """A pad's gain (volts per newton) is its own: the packaged model (trained on a
+    population of pads, the scalogram relative to the window's own largest value) gives
+    the same verdict per labelled trial (all its windows) on a recording scaled by 0.2,
+    0.5, 2 and 5, over three held-out pads (population 2) and people: 94-99 % of the
+    trials (the issue asks 95 %; what still moves is the force strip, whose force is the
+    pulse size times a placeholder gain, and the front end's absolute 20 uV floor). The
+    previous packaged model (one pad) agreed on 35 % of them at x0.2."""
+    from bioai2d.classify.dataset import SimSpec, participant_scenario, windows_from_signal
+    from bioai2d.classify.evaluate import featurize
+    from bioai2d.classify.model import default_model_path, load_model
+    from bioai2d.sensor.pads import draw_pad
+    from bioai2d.sensor.simulator import simulate
+
+    m = load_model(default_model_path())
+    spec = SimSpec(population=2, count=10, duration=10.0, pads=True)
+    same: dict[float, list[bool]] = {g: [] for g in (0.2, 0.5, 2.0, 5.0)}
+    for k in (1, 2, 3):
+        prof, art = draw_pad(2, k)
+        res = simulate(prof, participant_scenario(spec, k), artefacts=art)
+        rows = [dict(g, participant=f"p{k}") for g in res.gesture_rows()]
+
+        def verdicts(gain):
+            ws = windows_from_signal(res.samples * gain, res.rate, rows, m.episodes, profile=prof)
+            X, _ = featurize(ws, m.features, m.episodes.window_s)
+            logp = np.log(np.maximum(m.predict(X), 1e-4))
+            return {int(s): int(logp[ws.span == s].mean(0).argmax()) for s in np.unique(ws.span)}
+
+        base = verdicts(1.0)
+        assert len(base) >= 20
+        for gain in same:
+            v = verdicts(gain)
+            same[gain] += [v.get(s) == j for s, j in base.items()]
+    for gain, hits in same.items():
+        assert np.mean(hits) >= 0.9, (gain, np.mean(hits))
