@@ -158,7 +158,7 @@ def run_cv(args: argparse.Namespace, log) -> int:
     if args.threads < 1:
         raise UserError("--threads: need at least 1")
     require_torch()
-    config = EpisodeConfig()
+    config = EpisodeConfig(force=args.force)
     ws = dataset.from_recordings(recording_pairs(args), config)
     if args.init is not None:
         raise UserError("--init fine-tunes one model (bioai2d train); --cv trains each fold afresh")

@@ -108,6 +108,9 @@ def add_recipe_arguments(p) -> None:
                    help="image input (Supp. Fig. 23a)")
     p.add_argument("--scales", type=int, default=32, help="CWT scales (image rows)")
     p.add_argument("--cols", type=int, default=64, help="image columns per window")
+    p.add_argument("--force", default="placeholder", choices=["placeholder", "profile"],
+                   help="the force strip's force: the pulse sum times a fixed gain (follows the pad's gain), or "
+                        "newtons on the force curve of the pad's profile (the same force on any pad)")
     p.add_argument("--scale", default="adc", choices=["adc", "window"],
                    help="the scalogram's reference: the ADC's noise (the image follows the pad's gain) or the "
                         "window's own largest value (the same image on a pad of any gain)")
@@ -128,7 +131,9 @@ def feature_config(args):
 
     kind = "image" if args.model == "resnet" else "waveform"
     return FeatureConfig(kind=kind, variant=args.variant, scales=args.scales, cols=args.cols,
-                         timing=args.timing and kind == "image", scale=getattr(args, "scale", "adc"))
+                         timing=args.timing and kind == "image", scale=getattr(args, "scale", "adc"),
+                         # newtons span 0.01-50 N where the placeholder's volts-times-2 span ~1e-4-0.1
+                         force_ref=1e-2 if getattr(args, "force", "placeholder") == "profile" else 1e-4)
 
 
 def add_data_arguments(p: argparse.ArgumentParser) -> None:
@@ -284,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
     def log(s: str) -> None:
         print(s, file=sys.stderr, flush=True)
 
-    config = EpisodeConfig()
+    config = EpisodeConfig(force=args.force)
     fc = None
     if args.init is not None:
         if args.suite:

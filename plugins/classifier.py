@@ -133,7 +133,13 @@ class Classifier(Transform):
             raise InputError(f"{self.ctx.node}: the model {m.path.name} was trained on {m.rate:g} Hz windows; "
                              f"the samples come at {rate:g} Hz")
         detector = m.meta.get("detector") or {}
-        self.seg = EpisodeFrontEnd(rate, self.episodes, detector, RatioMap.from_film(film_for_profile(self.ctx.profile)))
+        curve = None
+        if self.episodes.force == "profile":  # newtons on the scene pad's force curve, as the model was trained
+            from bioai2d.locate.force import profile_curve
+
+            curve = profile_curve(self.ctx.profile)
+        self.seg = EpisodeFrontEnd(rate, self.episodes, detector, RatioMap.from_film(film_for_profile(self.ctx.profile)),
+                                   force_curve=curve)
         sg = self.seg.segmenter
         if sg.window // sg.factor != m.window:
             raise InputError(f"{self.ctx.node}: windows of {sg.window // sg.factor} samples, "

@@ -65,3 +65,48 @@ def test_a_simulated_participant_on_a_drawn_pad_gives_labelled_windows():
     a = _cache_path(Path("c"), spec, EpisodeConfig())
     b = _cache_path(Path("c"), SimSpec(population=5, count=1, duration=3.0), EpisodeConfig())
     assert a != b and "pads" in a.name and "pads" not in b.name
+
+
+def test_the_profile_force_is_the_same_on_a_weak_and_a_strong_pad():
+    """episodes.force "profile": the force strip's newtons come from the pad's own force
+    curve, so one person's touches read the same on pads of gain x0.3 and x3, where the
+    placeholder (the pulse sum times a fixed gain) reads ten times more on the strong one."""
+    from bioai2d.classify.dataset import SimSpec, participant_scenario, windows_from_signal
+    from bioai2d.classify.episodes import EpisodeConfig
+    from bioai2d.sensor.simulator import simulate
+
+    fixed = {name: (1.0, 1.0) for name in PadRanges.model_fields}
+    fixed.update(marangoni=(0.0, 0.0), hum=(0.3, 0.3))
+    spec = SimSpec(population=5, count=1, duration=3.0)
+    touches = {}
+    for gain in (0.3, 3.0):
+        prof, art = draw_pad(1, 1, PadRanges(**{**fixed, "gain": (gain, gain)}))
+        res = simulate(prof, participant_scenario(spec, 1), artefacts=art)
+        rows = [dict(g, participant="p") for g in res.gesture_rows()]
+        for mode in ("placeholder", "profile"):
+            ws = windows_from_signal(res.samples, res.rate, rows, EpisodeConfig(force=mode), profile=prof)
+            touches[gain, mode] = dict(zip(ws.touches[:, 0].astype(int).tolist(), ws.touches[:, 1].tolist()))
+
+    def ratio(mode):  # the same pulses on both pads (the weak pad misses the smallest)
+        weak, strong = touches[0.3, mode], touches[3.0, mode]
+        both = sorted(set(weak) & set(strong))
+        assert len(both) >= 50
+        return float(np.median([strong[i] / weak[i] for i in both]))
+
+    assert 5.0 < ratio("placeholder") < 20.0
+    assert 0.8 < ratio("profile") < 1.25
+    assert 0.05 < float(np.median(list(touches[0.3, "profile"].values()))) < 20.0  # newtons, in the seed's 0-50 N
+
+
+def test_a_profile_force_needs_the_pads_curve():
+    from bioai2d.classify.episodes import EpisodeConfig
+    from bioai2d.classify.frontend import EpisodeFrontEnd
+    from bioai2d.dsp.ratio import RatioMap
+    from bioai2d.errors import ConfigError
+    from bioai2d.sensor.film import film_for_profile
+
+    with pytest.raises(ConfigError, match="force curve"):
+        EpisodeFrontEnd(10000.0, EpisodeConfig(force="profile"), {"threshold": 5.0},
+                        RatioMap.from_film(film_for_profile(default_profile())))
+    with pytest.raises(ConfigError, match="force must be one of"):
+        EpisodeConfig(force="kilograms")

@@ -209,13 +209,20 @@ def windows(samples: np.ndarray, rate: float, config: EpisodeConfig, detector: d
     from .frontend import EpisodeFrontEnd
 
     filtered = BandpassFilter(rate, 50.0, 600.0, 4).process(samples)
-    fe = EpisodeFrontEnd(rate, config, detector or DETECTOR, RatioMap.from_film(film_for_profile(profile or default_profile())),
-                         channels=samples.shape[1])
+    pad = profile or default_profile()
+    fe = EpisodeFrontEnd(rate, config, detector or DETECTOR, RatioMap.from_film(film_for_profile(pad)),
+                         channels=samples.shape[1], force_curve=_force_curve(pad) if config.force == "profile" else None)
     items: list = []
     for index, start, stop, _missing in stretches(filtered.shape[0], gaps):
         items += fe.step(index, filtered[start:stop])
     items += fe.flush()
     return [w for w in items if isinstance(w, Window)]
+
+
+def _force_curve(profile):
+    from ..locate.force import profile_curve
+
+    return profile_curve(profile)
 
 
 def windows_from_signal(samples: np.ndarray, rate: float, labels: list[dict[str, Any]], config: EpisodeConfig,
@@ -335,7 +342,8 @@ def _cache_path(cache: Path, spec: SimSpec, config: EpisodeConfig) -> Path:
         from ..sensor.pads import PADS_VERSION
 
         sv["pads"] = PADS_VERSION  # a change to how pads are drawn is a new data set
-    key = hashlib.sha1(json.dumps([sv, config.to_dict(), DETECTOR, 2], sort_keys=True, default=list)
+    ep = {k: v for k, v in config.to_dict().items() if k != "force" or v != "placeholder"}  # (keys from before it)
+    key = hashlib.sha1(json.dumps([sv, ep, DETECTOR, 2], sort_keys=True, default=list)
                        .encode()).hexdigest()[:12]
     return cache / f"sim-pop{spec.population}{_pad_tag(spec)}-{spec.count}x{spec.duration:g}-{key}.npz"
 

@@ -40,6 +40,7 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from .decimate import Decimator, DecimatorState, decimation_factor
 
+FORCES = ("placeholder", "profile")
 #: |v| above this (V) is treated as 0, like the DSP stages do.
 SANE_LIMIT = 1.0e6
 
@@ -54,8 +55,14 @@ class EpisodeConfig:
     gap_s: float = 1.0
     lag_s: float = 0.25
     min_spikes: int = 1
+    #: a touch's force: "placeholder", the pulse sum times a fixed gain (2 N/V: it
+    #: follows the pad's gain), or "profile", newtons on the force curve of the
+    #: pad's profile (bioai2d.locate.force.profile_curve): the same force on any pad
+    force: str = "placeholder"
 
     def __post_init__(self) -> None:
+        if self.force not in FORCES:
+            raise ConfigError(f"episodes: force must be one of {', '.join(FORCES)}, got {self.force!r}")
         for name in ("window_s", "hop_s", "gap_s", "lag_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):

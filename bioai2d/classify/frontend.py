@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..dsp.ratio import RatioMap, locate_one
+from ..errors import ConfigError
 from ..dsp.spikes import DetectorConfig, DetectorState, SpikeDetector
 from .episodes import EpisodeConfig, EpisodeSegmenter, EpisodeState
 
@@ -56,7 +57,12 @@ class EpisodeFrontEnd:
     """``step(index, filtered_block)`` -> Window / EpisodeEnd items; ``flush()`` at end of stream."""
 
     def __init__(self, rate: float, episodes: EpisodeConfig, detector: dict, ratio_map: RatioMap,
-                 channels: int = 4):
+                 channels: int = 4, force_curve=None):
+        """``force_curve``: the pad's (a :class:`~bioai2d.locate.force.ForceCurve`), needed when
+        ``episodes.force`` is "profile"."""
+        if episodes.force == "profile" and force_curve is None:
+            raise ConfigError("classifier front end: episodes.force 'profile' needs the pad's force curve")
+        self.force = force_curve.one if episodes.force == "profile" else None
         self.rate = float(rate)
         self.detector = SpikeDetector(DetectorConfig.from_ms(self.rate, **detector), channels=channels, fit=False)
         self.segmenter = EpisodeSegmenter(episodes, self.rate)
@@ -80,7 +86,8 @@ class EpisodeFrontEnd:
             # noise of one channel: the spike carries the sum's (independent, equal channels)
             loc = locate_one(e.amplitudes, e.noise / 2.0, self.map, FORCE_PER_VOLT)
             if loc.ok:
-                out += self.segmenter.touch(e.index, loc.force)
+                force = loc.force if self.force is None else self.force(loc.force / FORCE_PER_VOLT)
+                out += self.segmenter.touch(e.index, force)
                 self.touches += 1
         return out
 
