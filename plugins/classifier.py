@@ -66,7 +66,7 @@ from bioai2d.classify.model import (
     load_model,
 )
 from bioai2d.dsp.ratio import RatioMap
-from bioai2d.errors import InputError
+from bioai2d.errors import ConfigError, InputError, Problem
 from bioai2d.messages import Emotion, Gesture, Message, SampleBlock
 from bioai2d.sensor.film import film_for_profile
 from bioai2d.stage import Emitted, StageContext, StageParams, Transform
@@ -95,6 +95,10 @@ class Classifier(Transform):
     class Params(StageParams):
         model: str | None = Field(None, description="ONNX model file (relative to the config); default: the packaged model, trained on simulated data")
         threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op CPU threads")
+        calibration: str | None = Field(
+            None, description="a model whose force is in newtons (trained with --force profile) reads it on this "
+                              "calibration's force curve (bioai2d calibrate with a force column); default: the "
+                              "scene profile's")
         gap_s: float | None = Field(None, gt=0, le=60, allow_inf_nan=False, description="quiet time that ends an episode (s); default: the model's")
         lag_s: float | None = Field(None, gt=0, le=10, allow_inf_nan=False, description="decide about a sample this long after it (s; > the detector's refractory time); default: the model's")
         context_s: float = Field(CONTEXT_S, ge=0, le=600, allow_inf_nan=False, description="also use the earlier episodes of the same gesture from this many seconds back (0 = each episode alone)")
@@ -106,6 +110,7 @@ class Classifier(Transform):
         self.seg: EpisodeFrontEnd | None = None
         self.featurizer: Featurizer | None = None
         self.acc: ContextAccumulator | None = None
+        self._force_curve = None  # the calibration's, for a newton-force model
         self.counters: dict[str, float] = {"windows": 0, "episodes": 0, "verdicts": 0, "late": 0, "spikes": 0,
                                            "feature_s": 0.0, "inference_s": 0.0}
 
@@ -122,6 +127,16 @@ class Classifier(Transform):
             raise ModelError.at(path, 0, f"classifier model: trained on {self.model.rate:g} Hz windows, but the "
                                          f"scene's sensor samples at {float(rate):g} Hz; train one for it "
                                          f"(bioai2d train, docs/classifier.md)")
+        if p.calibration is not None:
+            from bioai2d.locate.calibration import Calibration, calibration_file
+
+            cal_path = calibration_file(self.ctx, p.calibration)
+            cal = Calibration.load(cal_path)
+            cal.check_profile(self.ctx.profile, str(cal_path))
+            if cal.force is None:
+                raise ConfigError(Problem(str(cal_path), 0, f"{self.ctx.node}: this calibration has no force curve "
+                                                            "(bioai2d calibrate with a force column makes one)"))
+            self._force_curve = cal.force
         ep = self.model.episodes
         over = {k: v for k, v in (("gap_s", p.gap_s), ("lag_s", p.lag_s)) if v is not None}
         self.episodes = EpisodeConfig(**{**ep.to_dict(), **over}) if over else ep
@@ -134,10 +149,10 @@ class Classifier(Transform):
                              f"the samples come at {rate:g} Hz")
         detector = m.meta.get("detector") or {}
         curve = None
-        if self.episodes.force == "profile":  # newtons on the scene pad's force curve, as the model was trained
+        if self.episodes.force == "profile":  # newtons, as the model was trained: the calibration's, else the profile's
             from bioai2d.locate.force import profile_curve
 
-            curve = profile_curve(self.ctx.profile)
+            curve = self._force_curve or profile_curve(self.ctx.profile)
         self.seg = EpisodeFrontEnd(rate, self.episodes, detector, RatioMap.from_film(film_for_profile(self.ctx.profile)),
                                    force_curve=curve)
         sg = self.seg.segmenter

@@ -33,7 +33,7 @@ import numpy as np
 from pydantic import Field
 
 from bioai2d.errors import ConfigError, InputError, Problem
-from bioai2d.locate.calibration import Calibration
+from bioai2d.locate.calibration import Calibration, calibration_file
 from bioai2d.locate.force import F_MAX, ForceCurve, profile_curve
 from bioai2d.locate.methods import FLAGS, OK, REASONS, TouchLocator, flag_names
 from bioai2d.locate.model import model_for_film
@@ -182,14 +182,7 @@ class Locator(Transform):
             self.counters.setdefault(name, 0)
 
     def _calibration_path(self, value: str) -> Path:
-        first = self.ctx.resolve(value)
-        if first.is_file():
-            return first
-        here = Path(value).expanduser()
-        if here.is_file():
-            return here
-        raise ConfigError(Problem(str(first), 0, f"{self.ctx.node}: no such calibration file "
-                                                 f"(looked at {first} and {here.resolve()})"))
+        return calibration_file(self.ctx, value)
 
     def process(self, port: str, msg: Message) -> Emitted:
         if not isinstance(msg, Spike):

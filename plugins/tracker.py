@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 
 from pydantic import Field
 
-from bioai2d.errors import ConfigError, InputError, Problem
+from bioai2d.errors import InputError
 from bioai2d.locate.speed import RateSpeed
 from bioai2d.locate.tracker import Tracker as _Kernel, TrackerConfig, TrackerState, TrackUpdate
 from bioai2d.messages import Message, Swipe, Touch, Track, new_track
@@ -74,20 +74,15 @@ class Tracker(Transform):
         self.ignored = 0
 
     def _stack_locator(self, calibration: str | None):
-        from pathlib import Path
 
-        from bioai2d.locate.calibration import Calibration
+        from bioai2d.locate.calibration import Calibration, calibration_file
         from bioai2d.locate.methods import TouchLocator
         from bioai2d.locate.model import model_for_film
         from bioai2d.sensor.film import film_for_profile
 
         model = model_for_film(film_for_profile(self.ctx.profile))
         if calibration is not None:
-            path = self.ctx.resolve(calibration)
-            if not path.is_file():
-                path = Path(calibration).expanduser()
-            if not path.is_file():
-                raise ConfigError(Problem(str(calibration), 0, f"{self.ctx.node}: no such calibration file"))
+            path = calibration_file(self.ctx, calibration)
             cal = Calibration.load(path)
             cal.check_profile(self.ctx.profile, str(path))
             model = cal.model(model)

@@ -381,3 +381,42 @@ def test_the_packaged_model_gives_the_same_verdicts_on_a_recording_scaled_by_its
             same[gain] += [v.get(s) == j for s, j in base.items()]
     for gain, hits in same.items():
         assert np.mean(hits) >= 0.9, (gain, np.mean(hits))
+
+
+def test_a_newton_force_model_reads_the_force_on_the_calibrations_curve(tmp_path):
+    """A model trained with --force profile paints newtons: the stage takes them from
+    `calibration:` (bioai2d calibrate's force curve, relative to the config), else from
+    the scene profile's curve; a calibration without a force curve is refused, naming it."""
+    from dataclasses import replace
+
+    from bioai2d.errors import ConfigError
+    from bioai2d.locate.calibration import Calibration, base_spec
+    from bioai2d.locate.force import profile_curve
+    from bioai2d.sensor.profile import default_profile
+    from bioai2d.stage import StageContext
+    from bioai2d_plugins.classifier import Classifier
+
+    prof = default_profile()
+    own = profile_curve(prof).scaled(3.0, 1.0)  # this pad gives 3x the volts per newton
+
+    def cal(force):
+        xy = np.array([[30.0, 30.0], [70.0, 30.0], [70.0, 70.0], [30.0, 70.0]])
+        return Calibration(base=base_spec(prof), x=xy[:, 0], y=xy[:, 1], fractions=np.full((4, 4), 0.25),
+                           sigma=np.full(4, 0.01), pulses=np.full(4, 10), force=force)
+
+    cal(own).save(tmp_path / "cal.json")
+    cal(None).save(tmp_path / "nocurve.json")
+    ctx = StageContext(node="classifier", config_dir=tmp_path)
+    forces = {}
+    for name, params in (("calibrated", {"calibration": "cal.json"}), ("profile", {})):
+        st = Classifier(Classifier.Params(**params), ctx)
+        st.prepare()
+        st.episodes = replace(st.episodes, force="profile")  # as a --force profile model's metadata says
+        st._start(float(prof.adc.rate))
+        forces[name] = st.seg.force(0.01)
+    assert forces["calibrated"] == pytest.approx(own.one(0.01))
+    assert forces["profile"] == pytest.approx(profile_curve(prof).one(0.01)) != pytest.approx(forces["calibrated"])
+    with pytest.raises(ConfigError, match="nocurve.json.*no force curve"):
+        Classifier(Classifier.Params(calibration="nocurve.json"), ctx).prepare()
+    with pytest.raises(ConfigError, match="no such calibration file"):
+        Classifier(Classifier.Params(calibration="missing.json"), ctx).prepare()

@@ -224,3 +224,17 @@ def point_fractions(amplitudes: np.ndarray, sigma: np.ndarray, reject: float = 5
     # a fraction's noise from one pulse is ~ sqrt(3/4) / SNR (it shares the sum's)
     se = math.sqrt(0.75 / float(np.sum(w)))
     return mean, se, int(keep.sum())
+
+
+def calibration_file(ctx, value: str) -> Path:
+    """A stage's ``calibration:`` param as a file: relative to the config's folder, else to
+    the working directory; a ConfigError naming both places when neither has it."""
+    first = ctx.resolve(value)
+    if first.is_file():
+        return first
+    here = Path(value).expanduser()
+    if here.is_file():
+        return here
+    raise ConfigError(Problem(str(first), 0, f"{ctx.node}: no such calibration file "
+                                             f"(looked at {first} and {here.resolve()})"))
+
