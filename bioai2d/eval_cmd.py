@@ -198,13 +198,11 @@ def run(args: argparse.Namespace) -> int:
     recordings = recording_pairs(args) or None
     if args.pads < 0:
         raise UserError("--pads: need 0 (the default pad) or more")
-    from .sensor.pads import parse_pad
+    from .train_cmd import simulated_pad
 
-    pad = parse_pad(args.pad) if args.pad is not None else None
+    pad = simulated_pad(args)
     if (args.pads or pad) and recordings:
         raise UserError("--pads and --pad draw simulated pads; they do not go with --recording")
-    if args.pads and pad:
-        raise UserError("--pad (one pad for everyone) and --pads (a pad each) exclude each other")
     reports = evaluate_paths(_model_paths(args), args.threads, args.pads or args.test_participants,
                              args.test_population, args.duration, args.cache, args.workers, recordings, log,
                              pads=bool(args.pads), pad=pad)

@@ -192,16 +192,22 @@ def load_data(args, config, log):
             raise UserError(f"{what}: need at least 1")
     if args.train_population == args.test_population:
         raise UserError("--train-population and --test-population must differ (held-out people must be new)")
-    from .sensor.pads import parse_pad
-
-    pad = parse_pad(args.pad) if args.pad is not None else None
-    if pad is not None and args.pads:
-        raise UserError("--pad (one pad for everyone) and --pads (a pad each) exclude each other")
+    pad = simulated_pad(args)
     tr = dataset.simulated(dataset.SimSpec(args.train_population, args.train_participants, args.duration,
                                            pads=args.pads, pad=pad), config, cache, args.workers, log)
     te = dataset.simulated(dataset.SimSpec(args.test_population, args.test_participants, args.duration,
                                            pads=args.pads, pad=pad), config, cache, args.workers, log)
     return tr, te, {"by": "population", "population": args.test_population}
+
+
+def simulated_pad(args: argparse.Namespace) -> tuple[int, int] | None:
+    """``--pad P:K`` as a pair (None without it); it and ``--pads`` exclude each other."""
+    from .sensor.pads import parse_pad
+
+    pad = parse_pad(args.pad) if args.pad is not None else None
+    if pad is not None and args.pads:
+        raise UserError("--pad (one pad for everyone) and --pads (a pad each) exclude each other")
+    return pad
 
 
 def people(ws) -> str:

@@ -22,7 +22,6 @@ are clipped.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
@@ -225,7 +224,7 @@ class SpikeDetector(Transform):
         if self._kernel is None:
             return None
         return DetectorHandover(self._rate, self._kernel.config, self._kernel.state.copy(),
-                                RailRuns(deque(self._rails.runs, maxlen=self._rails.runs.maxlen)), self.railed)
+                                self._rails.copy(), self.railed)
 
     def restore(self, state: Any) -> None:
         """Continue a predecessor's stream: same params give identical events.
@@ -242,7 +241,7 @@ class SpikeDetector(Transform):
             kernel.adopt(state.state)  # a new method starts afresh (its own noise warm-up)
         self._kernel = kernel
         if state.rails is not None:
-            self._rails = RailRuns(deque(state.rails.runs, maxlen=state.rails.runs.maxlen))
+            self._rails = state.rails.copy()
         self.railed = state.railed
 
     def _new_kernel(self, config: DetectorConfig | TrainConfig, channels: int) -> _Kernel | TrainDetector:

@@ -425,6 +425,27 @@ def test_the_stage_messages_are_the_constructors():
         a.x = 2.0  # still frozen
 
 
+def _two_finger_stroke(pulses: int, lag: float) -> list[tuple[float, int, float, float]]:
+    """(t, finger, x, y): two fingers 15 mm apart stroking +y at 60 mm/s, a pulse per 2 mm
+    hair each, the second finger's ``lag`` s behind the first's."""
+    out = []
+    for k in range(pulses):
+        for f, (x0, t0) in enumerate(((50.0, 0.0), (65.0, lag))):
+            t = t0 + k * 2.0 / 60.0
+            out.append((t, f, x0, 30.0 + 60.0 * t))
+    return out
+
+
+def _track_fingers(tr: Tracker, touches, cov, rate: float = 10000.0) -> dict[int, set[int]]:
+    """The touches in time order through ``tr``: track id -> the fingers it took."""
+    ids: dict[int, set[int]] = {}
+    for t, f, x, y in sorted(touches):
+        ups, _ = tr.update(int(round(t * rate)), rate, x, y, cov)
+        for u in ups:
+            ids.setdefault(u.id, set()).add(f)
+    return ids
+
+
 @pytest.mark.parametrize("start_jump, clean", [(8.0, True), (1e9, False)])
 def test_two_fingers_starting_together_start_two_tracks_not_one_between_them(start_jump, clean):
     # two fingers 15 mm apart stroke +y at 60 mm/s, their hairs (2 mm) out of step: the
@@ -432,17 +453,7 @@ def test_two_fingers_starting_together_start_two_tracks_not_one_between_them(sta
     # A one-touch track has no velocity yet; without start_jump (1e9) its prior takes that
     # pulse, and the track between the fingers swallows both: no clean track comes out
     tr = Tracker(TrackerConfig(start_jump=start_jump))
-    rate, cov = 10000.0, (0.25, 0.0, 0.25)
-    touches = []
-    for k in range(12):
-        for f, (x0, t0) in enumerate(((50.0, 0.0), (65.0, 0.02))):
-            t = t0 + k * 2.0 / 60.0
-            touches.append((t, f, x0, 30.0 + 60.0 * t))
-    ids: dict[int, set[int]] = {}
-    for t, f, x, y in sorted(touches):
-        ups, _ = tr.update(int(round(t * rate)), rate, x, y, cov)
-        for u in ups:
-            ids.setdefault(u.id, set()).add(f)
+    ids = _track_fingers(tr, _two_finger_stroke(12, 0.02), (0.25, 0.0, 0.25))
     two_clean = sorted(map(sorted, ids.values())) == [[0], [1]]  # two tracks, one finger each
     assert two_clean == clean, ids
 
@@ -456,19 +467,10 @@ def test_a_touch_between_two_fingers_is_their_two_pulses_at_once_not_a_finger(mi
     # strokes`, its next touch then often starts a third track); the rule
     # (mix_margin) leaves it out and counts it
     tr = Tracker(TrackerConfig(mix_margin=mix_margin))
-    rate, cov = 10000.0, (0.36, 0.0, 0.36)
-    touches = []
-    for k in range(14):
-        for f, (x0, t0) in enumerate(((50.0, 0.0), (65.0, 0.016))):
-            t = t0 + k * 2.0 / 60.0
-            touches.append((t, f, x0, 30.0 + 60.0 * t))
+    touches = _two_finger_stroke(14, 0.016)
     t_mix = 5 * 2.0 / 60.0 + 0.004
     touches.append((t_mix, -1, 50.0 + 5.0, 30.0 + 60.0 * t_mix))
-    ids: dict[int, set[int]] = {}
-    for t, f, x, y in sorted(touches):
-        ups, _ = tr.update(int(round(t * rate)), rate, x, y, cov)
-        for u in ups:
-            ids.setdefault(u.id, set()).add(f)
+    ids = _track_fingers(tr, touches, (0.36, 0.0, 0.36))
     assert sorted(map(sorted, ids.values())) == [[0], [1]]
     if mix_margin:  # left out and counted: no tentative track from it either
         assert tr.state.mixed == 1 and tr.state.started == 2

@@ -49,6 +49,9 @@ class RailRuns:
                 bits |= b
         return tuple(k for k in range(bits.bit_length()) if bits >> k & 1)
 
+    def copy(self) -> "RailRuns":
+        return RailRuns(deque(self.runs, maxlen=self.runs.maxlen))
+
     def forget(self, before: int) -> None:
         """Drop the stretches that end before sample ``before``."""
         while self.runs and self.runs[0][1] <= before:

@@ -437,14 +437,16 @@ class Tracker:
         cfg = self.config
         if cfg.mix_margin <= 0:
             return False
+        fresh = [(t, dt) for t in self.state.tracks
+                 if t.id and t.n >= cfg.min_hits and (dt := max(index - t.last, 0) / rate) <= cfg.mix_fresh]
+        if len(fresh) < 2:
+            return False  # (one finger: the usual touch pays nothing more)
         far = []  # fresh confirmed tracks' predictions that explain the touch poorly
-        for t in self.state.tracks:
-            dt = max(index - t.last, 0) / rate
-            if t.id and t.n >= cfg.min_hits and dt <= cfg.mix_fresh:
-                inn = self._innovation(t, dt, x, y, R)
-                if inn is None or inn[0] < cfg.mix_k ** 2 or math.hypot(inn[2], inn[3]) <= cfg.mix_margin:
-                    continue  # a touch its own track explains is that finger's
-                far.append((x - inn[2], y - inn[3]))
+        for t, dt in fresh:
+            inn = self._innovation(t, dt, x, y, R)
+            if inn is None or inn[0] < cfg.mix_k ** 2 or math.hypot(inn[2], inn[3]) <= cfg.mix_margin:
+                continue  # a touch its own track explains is that finger's
+            far.append((x - inn[2], y - inn[3]))
         if len(far) < 2:
             return False
         tol = cfg.mix_k * math.sqrt(max(R[0], R[2]))
